@@ -1,0 +1,22 @@
+"""Errors that reach the user as one line (CONTRACT §3: exit status 2, no traceback)."""
+
+
+class InputError(Exception):
+    """Bad user input: a model file, a data file or an option.
+
+    ``source`` names the file (or ``option``), ``field`` the key, column or option name.
+    """
+
+    def __init__(self, source, field, message):
+        self.source = str(source)
+        self.field = str(field) if field is not None else ""
+        self.message = str(message)
+        super().__init__(self.line())
+
+    def line(self):
+        where = f"{self.source}: {self.field}" if self.field else self.source
+        return f"{where}: {self.message}"
+
+
+class DivergenceError(Exception):
+    """A run that left the region where the cost is finite and could not come back."""

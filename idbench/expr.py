@@ -1,0 +1,173 @@
+"""Safe arithmetic expressions for matrix entries (CONTRACT §1).
+
+Grammar (no eval, no attribute access, no calls)::
+
+    expr  := term (("+" | "-") term)*
+    term  := unary (("*" | "/") unary)*
+    unary := ("+" | "-") unary | atom
+    atom  := NUMBER | NAME | "(" expr ")"
+
+An :class:`Expr` evaluates to a value and its exact gradient with respect to the
+parameters (forward-mode differentiation of the parse tree).
+"""
+from __future__ import annotations
+
+import math
+import re
+
+MAX_DEPTH = 64
+MAX_LENGTH = 2000
+_TOKEN = re.compile(r"\s*(?:(\d+\.?\d*(?:[eE][+-]?\d+)?|\.\d+(?:[eE][+-]?\d+)?)|([A-Za-z_][A-Za-z_0-9]*)|(.))")
+
+
+class ExprError(ValueError):
+    """An expression that does not parse or cannot be evaluated."""
+
+
+def _tokens(text):
+    if len(text) > MAX_LENGTH:
+        raise ExprError(f"expression longer than {MAX_LENGTH} characters")
+    out = []
+    pos = 0
+    text = text.rstrip()
+    while pos < len(text):
+        m = _TOKEN.match(text, pos)
+        number, name, other = m.groups()
+        if number is not None:
+            value = float(number)
+            if not math.isfinite(value):
+                raise ExprError(f"number {number!r} is not finite")
+            out.append(("num", value))
+        elif name is not None:
+            out.append(("name", name))
+        elif other in "+-*/()":
+            out.append((other, None))
+        else:
+            raise ExprError(f"unexpected character {other!r}")
+        pos = m.end()
+    return out
+
+
+class _Parser:
+    def __init__(self, tokens):
+        self.tokens = tokens
+        self.i = 0
+        self.depth = 0
+
+    def peek(self):
+        return self.tokens[self.i][0] if self.i < len(self.tokens) else None
+
+    def take(self):
+        tok = self.tokens[self.i]
+        self.i += 1
+        return tok
+
+    def nest(self):
+        self.depth += 1
+        if self.depth > MAX_DEPTH:
+            raise ExprError(f"nesting deeper than {MAX_DEPTH}")
+
+    def expr(self):
+        node = self.term()
+        while self.peek() in ("+", "-"):
+            op = self.take()[0]
+            node = (op, node, self.term())
+        return node
+
+    def term(self):
+        node = self.unary()
+        while self.peek() in ("*", "/"):
+            op = self.take()[0]
+            node = (op, node, self.unary())
+        return node
+
+    def unary(self):
+        if self.peek() in ("+", "-"):
+            op = self.take()[0]
+            self.nest()
+            node = self.unary()
+            self.depth -= 1
+            return ("neg", node) if op == "-" else node
+        return self.atom()
+
+    def atom(self):
+        kind = self.peek()
+        if kind is None:
+            raise ExprError("expression ends too early")
+        tok = self.take()
+        if kind == "num":
+            return ("num", tok[1])
+        if kind == "name":
+            return ("name", tok[1])
+        if kind == "(":
+            self.nest()
+            node = self.expr()
+            self.depth -= 1
+            if self.peek() != ")":
+                raise ExprError("missing ')'")
+            self.take()
+            return node
+        raise ExprError(f"unexpected {kind!r}")
+
+
+def _names(node, acc):
+    kind = node[0]
+    if kind == "name":
+        acc.add(node[1])
+    elif kind == "neg":
+        _names(node[1], acc)
+    elif kind in "+-*/":
+        _names(node[1], acc)
+        _names(node[2], acc)
+    return acc
+
+
+class Expr:
+    """A parsed expression; ``names`` are the parameter names it uses."""
+
+    def __init__(self, text):
+        self.text = str(text)
+        tokens = _tokens(self.text)
+        if not tokens:
+            raise ExprError("empty expression")
+        parser = _Parser(tokens)
+        self.tree = parser.expr()
+        if parser.i != len(tokens):
+            raise ExprError(f"unexpected {tokens[parser.i][0]!r} after a complete expression")
+        self.names = frozenset(_names(self.tree, set()))
+
+    def __repr__(self):
+        return f"Expr({self.text!r})"
+
+    def evaluate(self, values):
+        """Value and gradient ``{name: d value / d name}`` at ``values`` (exact)."""
+        return _eval(self.tree, values)
+
+
+def _eval(node, values):
+    kind = node[0]
+    if kind == "num":
+        return node[1], {}
+    if kind == "name":
+        return float(values[node[1]]), {node[1]: 1.0}
+    if kind == "neg":
+        v, g = _eval(node[1], values)
+        return -v, {k: -d for k, d in g.items()}
+    a, ga = _eval(node[1], values)
+    b, gb = _eval(node[2], values)
+    if kind == "+":
+        return a + b, _combine(ga, 1.0, gb, 1.0)
+    if kind == "-":
+        return a - b, _combine(ga, 1.0, gb, -1.0)
+    if kind == "*":
+        return a * b, _combine(ga, b, gb, a)
+    if b == 0.0:
+        raise ExprError("division by zero")
+    return a / b, _combine(ga, 1.0 / b, gb, -a / (b * b))
+
+
+def _combine(ga, wa, gb, wb):
+    out = {k: wa * d for k, d in ga.items()}
+    for k, d in gb.items():
+        out[k] = out.get(k, 0.0) + wb * d
+    return out

@@ -1,0 +1,450 @@
+"""Compiled loop kernels: the one engine every method runs on (DESIGN.md "Speed").
+
+Explicit loops in numba (``cache=True``). Conventions: time axis first; matrices
+time-invariant within a maneuver; measurement patterns (which outputs are present at a
+sample) are precomputed, so the kernels see per-pattern information matrices
+
+    W_p = H_sᵀ R_s⁻¹ H_s,   L_p = Hᵀ R̃_p,   R̃_p = R_s⁻¹ embedded in m×m (zeros elsewhere)
+
+where s selects the outputs present in pattern p. Missing cells of z hold 0.
+"""
+import numpy as np
+from numba import njit
+
+# -- small dense helpers (explicit loops; sizes are a few dozen at most) -----------------
+
+
+@njit(cache=True)
+def cholesky_inplace(A, n):
+    """Lower Cholesky factor of A[:n, :n] in place; returns False if not positive definite."""
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= A[j, k] * A[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= A[i, k] * A[j, k]
+            A[i, j] = s / d
+    for j in range(n):
+        for i in range(j):
+            A[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def cholesky_solve_inplace(L, n, b):
+    """Solve (L Lᵀ) X = b in place; b is (n,) or (n, k)."""
+    if b.ndim == 1:
+        for i in range(n):
+            s = b[i]
+            for k in range(i):
+                s -= L[i, k] * b[k]
+            b[i] = s / L[i, i]
+        for i in range(n - 1, -1, -1):
+            s = b[i]
+            for k in range(i + 1, n):
+                s -= L[k, i] * b[k]
+            b[i] = s / L[i, i]
+    else:
+        for c in range(b.shape[1]):
+            for i in range(n):
+                s = b[i, c]
+                for k in range(i):
+                    s -= L[i, k] * b[k, c]
+                b[i, c] = s / L[i, i]
+            for i in range(n - 1, -1, -1):
+                s = b[i, c]
+                for k in range(i + 1, n):
+                    s -= L[k, i] * b[k, c]
+                b[i, c] = s / L[i, i]
+
+
+# -- backward information filter (MATH §2, exact time-varying) ---------------------------
+
+
+@njit(cache=True)
+def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB):
+    """Backward information filter, MATH §2: fills K_B(k), w_B(k) for k = 0..N-2.
+
+    ``Phis`` is (1, n, n) for a time-invariant model or (N-1, n, n) with Φ(k) (the
+    linearized augmented system). Returns (S_{0|0}, y_{0|0}). ``pat[k]`` < 0: no measurement.
+    """
+    N = z.shape[0]
+    n = Phis.shape[1]
+    q = Gw.shape[1]
+    m = z.shape[1]
+    nu = u.shape[1]
+    S = np.zeros((n, n))
+    y = np.zeros(n)
+    SG = np.zeros((n, q))
+    C = np.zeros((q, q))
+    M = np.zeros((n, n))
+    T = np.zeros((n, n))
+    yp = np.zeros(n)
+    v = np.zeros(n)
+    e = np.zeros(m)
+    gy = np.zeros(q)
+    for k in range(N - 1, -1, -1):
+        p = pat[k]
+        if p >= 0:  # measurement update
+            for i in range(m):
+                s = z[k, i]
+                for j in range(nu):
+                    s -= D[i, j] * u[k, j]
+                e[i] = s
+            for i in range(n):
+                s = 0.0
+                for j in range(m):
+                    s += L[p, i, j] * e[j]
+                y[i] += s
+                for j in range(n):
+                    S[i, j] += W[p, i, j]
+        if k == 0:
+            break
+        Phi = Phis[0] if Phis.shape[0] == 1 else Phis[k - 1]
+        # downdate to k-1: C = Q^{-1} + Γwᵀ S Γw, K_B = C^{-1} Γwᵀ S, w_B = C^{-1} Γwᵀ y
+        for i in range(n):
+            for a in range(q):
+                s = 0.0
+                for j in range(n):
+                    s += S[i, j] * Gw[j, a]
+                SG[i, a] = s
+        for a in range(q):
+            for b in range(q):
+                s = Qinv[a, b]
+                for j in range(n):
+                    s += Gw[j, a] * SG[j, b]
+                C[a, b] = s
+            s = 0.0
+            for j in range(n):
+                s += Gw[j, a] * y[j]
+            gy[a] = s
+        if q > 0:
+            cholesky_inplace(C, q)
+            for a in range(q):
+                for j in range(n):
+                    KB[k - 1, a, j] = SG[j, a]
+                wB[k - 1, a] = gy[a]
+            cholesky_solve_inplace(C, q, KB[k - 1])
+            cholesky_solve_inplace(C, q, wB[k - 1])
+        # y' = y - S Γu u_{k-1};  y_{k-1|k} = Φᵀ (y' - K_Bᵀ Γwᵀ y')
+        for i in range(n):
+            s = y[i]
+            for j in range(n):
+                t = 0.0
+                for c in range(nu):
+                    t += Gu[j, c] * u[k - 1, c]
+                s -= S[i, j] * t
+            yp[i] = s
+        for a in range(q):
+            s = 0.0
+            for j in range(n):
+                s += Gw[j, a] * yp[j]
+            gy[a] = s
+        for j in range(n):
+            s = yp[j]
+            for a in range(q):
+                s -= KB[k - 1, a, j] * gy[a]
+            v[j] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Phi[j, i] * v[j]
+            y[i] = s
+        # M = S - (S Γw) K_B ;  S_{k-1|k} = Φᵀ M Φ (symmetrized)
+        for i in range(n):
+            for j in range(n):
+                s = S[i, j]
+                for a in range(q):
+                    s -= SG[i, a] * KB[k - 1, a, j]
+                M[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for l in range(n):
+                    s += M[i, l] * Phi[l, j]
+                T[i, j] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = 0.0
+                for l in range(n):
+                    s += Phi[l, i] * T[l, j]
+                S[i, j] = s
+                S[j, i] = s
+    return S, y
+
+
+@njit(cache=True)
+def backward_information_steady(Phi, Gu, Kw, F, S, L, pat, D, u, z, wB):
+    """Steady-state backward information filter: S_{k|k} = S∞, F and K_w = C∞⁻¹Γwᵀ fixed.
+
+    y_{k|k} = y_{k|k+1} + L_p(z_k - D u_k);  w_B(k-1) = K_w y_{k|k};
+    y_{k-1|k} = F (y_{k|k} - S∞ Γu u_{k-1}).  O(n²) per sample; returns y_{0|0}.
+    """
+    N = z.shape[0]
+    n = Phi.shape[0]
+    q = Kw.shape[0]
+    m = z.shape[1]
+    nu = u.shape[1]
+    y = np.zeros(n)
+    yp = np.zeros(n)
+    e = np.zeros(m)
+    v = np.zeros(n)
+    for k in range(N - 1, -1, -1):
+        p = pat[k]
+        if p >= 0:
+            for i in range(m):
+                s = z[k, i]
+                for j in range(nu):
+                    s -= D[i, j] * u[k, j]
+                e[i] = s
+            for i in range(n):
+                s = 0.0
+                for j in range(m):
+                    s += L[p, i, j] * e[j]
+                y[i] += s
+        if k == 0:
+            break
+        for a in range(q):
+            s = 0.0
+            for j in range(n):
+                s += Kw[a, j] * y[j]
+            wB[k - 1, a] = s
+        for j in range(n):
+            s = 0.0
+            for c in range(nu):
+                s += Gu[j, c] * u[k - 1, c]
+            v[j] = s
+        for i in range(n):
+            s = y[i]
+            for j in range(n):
+                s -= S[i, j] * v[j]
+            yp[i] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += F[i, j] * yp[j]
+            y[i] = s
+    return y
+
+
+@njit(cache=True)
+def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0, xs, ws, lam, r):
+    """Forward smoother and multipliers, MATH §2.
+
+    ŵ_k = w_B(k) - K_B(k)(Φx̂_k + Γu u_k);  x̂_{k+1} = Φx̂_k + Γu u_k + Γw ŵ_k;
+    r_k = R̃_p ν̂_k;  λ_k = Φᵀλ_{k+1} - Hᵀ r_k (λ_N = 0).  ``KB`` with one slice is steady;
+    ``Phis``/``Hs`` with one slice are time invariant, else Φ(k), H(k).
+    Returns ½Σŵᵀ Q⁻¹ŵ + ½Σν̂ᵀR⁻¹ν̂ (the x0 prior term is added by the caller).
+    """
+    N = z.shape[0]
+    n = Phis.shape[1]
+    q = Gw.shape[1]
+    m = z.shape[1]
+    nu = u.shape[1]
+    steady = KB.shape[0] == 1 and N > 2
+    Phi = Phis[0]
+    H = Hs[0]
+    a = np.zeros(n)
+    nu_k = np.zeros(m)
+    for i in range(n):
+        xs[0, i] = x0[i]
+    cost = 0.0
+    for k in range(N):
+        p = pat[k]
+        H = Hs[0] if Hs.shape[0] == 1 else Hs[k]
+        Phi = Phis[0] if Phis.shape[0] == 1 else Phis[min(k, Phis.shape[0] - 1)]
+        if p >= 0:
+            for i in range(m):
+                s = z[k, i]
+                for j in range(n):
+                    s -= H[i, j] * xs[k, j]
+                for j in range(nu):
+                    s -= D[i, j] * u[k, j]
+                nu_k[i] = s
+            for i in range(m):
+                s = 0.0
+                for j in range(m):
+                    s += Rt[p, i, j] * nu_k[j]
+                r[k, i] = s
+                cost += 0.5 * nu_k[i] * s
+        else:
+            for i in range(m):
+                r[k, i] = 0.0
+        if k == N - 1:
+            break
+        kb = 0 if steady else k
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Phi[i, j] * xs[k, j]
+            for c in range(nu):
+                s += Gu[i, c] * u[k, c]
+            a[i] = s
+        for b in range(q):
+            s = wB[k, b]
+            for j in range(n):
+                s -= KB[kb, b, j] * a[j]
+            ws[k, b] = s
+        for b in range(q):
+            s = 0.0
+            for c in range(q):
+                s += Qinv[b, c] * ws[k, c]
+            cost += 0.5 * ws[k, b] * s
+        for i in range(n):
+            s = a[i]
+            for b in range(q):
+                s += Gw[i, b] * ws[k, b]
+            xs[k + 1, i] = s
+    for k in range(N - 1, -1, -1):
+        H = Hs[0] if Hs.shape[0] == 1 else Hs[k]
+        Phi = Phis[0] if Phis.shape[0] == 1 else Phis[min(k, Phis.shape[0] - 1)]
+        for i in range(n):
+            s = 0.0
+            if k < N - 1:
+                for j in range(n):
+                    s += Phi[j, i] * lam[k + 1, j]
+            for j in range(m):
+                s -= H[j, i] * r[k, j]
+            lam[k, i] = s
+    return cost
+
+
+# -- Kalman filter (time-varying, predictor/corrector, missing channels) -----------------
+
+
+@njit(cache=True)
+def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
+    """Time-varying Kalman filter from (x̄_0, P_0); Joseph-form covariance update.
+
+    Returns (½Σ eᵀΣ⁻¹e, Σ ln|Σ_k|, number of scalar measurements). Innovations use the
+    outputs present at each sample (per channel).
+    """
+    N = z.shape[0]
+    n = Phi.shape[0]
+    m = z.shape[1]
+    nu = u.shape[1]
+    q = Gw.shape[1]
+    P = P0.copy()
+    x = x0.copy()
+    GQG = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(q):
+                for b in range(q):
+                    s += Gw[i, a] * Q[a, b] * Gw[j, b]
+            GQG[i, j] = s
+    idx = np.zeros(m, dtype=np.int64)
+    Sig = np.zeros((m, m))
+    PHt = np.zeros((n, m))
+    K = np.zeros((n, m))
+    e = np.zeros(m)
+    IKH = np.zeros((n, n))
+    T = np.zeros((n, n))
+    quad = 0.0
+    logdet = 0.0
+    count = 0
+    for k in range(N):
+        for i in range(n):
+            xpred[k, i] = x[i]
+        ms = 0
+        for i in range(m):
+            if mask[k, i]:
+                idx[ms] = i
+                ms += 1
+        if ms > 0:
+            for a in range(ms):
+                i = idx[a]
+                s = z[k, i]
+                for j in range(n):
+                    s -= H[i, j] * x[j]
+                for j in range(nu):
+                    s -= D[i, j] * u[k, j]
+                e[a] = s
+                for j in range(n):
+                    t = 0.0
+                    for l in range(n):
+                        t += P[j, l] * H[i, l]
+                    PHt[j, a] = t
+            for a in range(ms):
+                for b in range(ms):
+                    s = R[idx[a], idx[b]]
+                    for j in range(n):
+                        s += H[idx[a], j] * PHt[j, b]
+                    Sig[a, b] = s
+            if not cholesky_inplace(Sig, ms):
+                return np.inf, np.inf, count
+            for a in range(ms):
+                logdet += 2.0 * np.log(Sig[a, a])
+            # K = P Hᵀ Σ⁻¹ : solve Σ Kᵀ = H P
+            Kt = np.zeros((ms, n))
+            for a in range(ms):
+                for j in range(n):
+                    Kt[a, j] = PHt[j, a]
+            cholesky_solve_inplace(Sig, ms, Kt)
+            w = e[:ms].copy()
+            cholesky_solve_inplace(Sig, ms, w)
+            for a in range(ms):
+                quad += 0.5 * e[a] * w[a]
+            count += ms
+            for j in range(n):
+                s = x[j]
+                for a in range(ms):
+                    s += Kt[a, j] * e[a]
+                x[j] = s
+            # Joseph form: P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
+            for i in range(n):
+                for j in range(n):
+                    s = 1.0 if i == j else 0.0
+                    for a in range(ms):
+                        s -= Kt[a, i] * H[idx[a], j]
+                    IKH[i, j] = s
+            for i in range(n):
+                for j in range(n):
+                    s = 0.0
+                    for l in range(n):
+                        s += IKH[i, l] * P[l, j]
+                    T[i, j] = s
+            for i in range(n):
+                for j in range(i, n):
+                    s = 0.0
+                    for l in range(n):
+                        s += T[i, l] * IKH[j, l]
+                    for a in range(ms):
+                        for b in range(ms):
+                            s += Kt[a, i] * R[idx[a], idx[b]] * Kt[b, j]
+                    P[i, j] = s
+                    P[j, i] = s
+        for i in range(n):
+            xfilt[k, i] = x[i]
+        if k == N - 1:
+            break
+        xn = np.zeros(n)
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Phi[i, j] * x[j]
+            for c in range(nu):
+                s += Gu[i, c] * u[k, c]
+            xn[i] = s
+        x[:] = xn
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for l in range(n):
+                    s += Phi[i, l] * P[l, j]
+                T[i, j] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = GQG[i, j]
+                for l in range(n):
+                    s += T[i, l] * Phi[j, l]
+                P[i, j] = s
+                P[j, i] = s
+    return quad, logdet, count

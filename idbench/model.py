@@ -1,0 +1,386 @@
+"""Model files (CONTRACT §1): parameterized linear state-space models.
+
+A :class:`Model` maps the parameter vector θ to the discrete matrices of MATH §1,
+
+    x_{k+1} = Φ x_k + Γu u_k + Γw w_k,   z_k = H x_k + D u_k + v_k,
+
+exactly, with their derivatives. Continuous-time models are discretized by the zero-order
+hold of MATH §1, ``expm([[A, B, B_w], [0, 0, 0], [0, 0, 0]]·dt)``; gradients are pulled back
+through it with the Fréchet adjoint (one ``expm_frechet`` call for all parameters).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.linalg import expm, expm_frechet
+
+from .errors import InputError
+from .expr import Expr, ExprError
+
+DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
+CONTINUOUS = ("A", "B", "B_w", "H", "D")
+TOP_KEYS = {"name", "description", "time", "dt", "states", "inputs", "outputs", "noises",
+            "matrices", "noise", "initial_state", "parameters", "simulation", "variants"}
+PARAM_KEYS = {"initial", "prior_mean", "prior_std", "lower", "upper", "true"}
+
+
+@dataclass(frozen=True)
+class Parameter:
+    name: str
+    initial: float
+    prior_mean: float | None = None
+    prior_std: float | None = None
+    lower: float = -math.inf
+    upper: float = math.inf
+    true: float | None = None
+
+
+@dataclass(frozen=True)
+class System:
+    """Discrete system matrices at one θ (names as MATH §1)."""
+    Phi: np.ndarray
+    Gamma_u: np.ndarray
+    Gamma_w: np.ndarray
+    H: np.ndarray
+    D: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Matrix:
+    """A matrix whose entries are numbers or expressions of θ."""
+    constant: np.ndarray
+    entries: tuple  # ((row, col, Expr), ...)
+
+    def evaluate(self, values, index, p):
+        """Value and Jacobian ∂X/∂θ, shape (p, rows, cols), exact."""
+        value = self.constant.copy()
+        jac = np.zeros((p,) + value.shape)
+        for r, c, ex in self.entries:
+            v, g = ex.evaluate(values)
+            value[r, c] = v
+            for name, d in g.items():
+                jac[index[name], r, c] += d
+        return value, jac
+
+
+@dataclass(frozen=True)
+class Model:
+    name: str
+    time: str
+    dt: float
+    states: tuple
+    inputs: tuple
+    outputs: tuple
+    noises: tuple
+    matrices: dict
+    Q: np.ndarray
+    R: np.ndarray
+    x0: np.ndarray
+    P0: np.ndarray | None            # None: diffuse (P0^{-1} = 0); all zeros: x0 known
+    parameters: tuple
+    source: str = "<model>"
+    extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants
+
+    # -- sizes and θ ---------------------------------------------------------------
+    @property
+    def n(self):
+        return len(self.states)
+
+    @property
+    def p(self):
+        return len(self.parameters)
+
+    @property
+    def names(self):
+        return tuple(par.name for par in self.parameters)
+
+    @property
+    def theta0(self):
+        return np.array([par.initial for par in self.parameters], dtype=float)
+
+    @property
+    def theta_true(self):
+        vals = [par.true for par in self.parameters]
+        return None if any(v is None for v in vals) else np.array(vals, dtype=float)
+
+    def with_initial(self, theta):
+        pars = tuple(replace(par, initial=float(t)) for par, t in zip(self.parameters, theta))
+        return replace(self, parameters=pars)
+
+    def prior(self):
+        """(θ_0, Θ^{-1} diagonal) of the prior term; weights 0 where no prior is given."""
+        mean = np.array([par.prior_mean if par.prior_std else 0.0 for par in self.parameters])
+        weight = np.array([1.0 / par.prior_std ** 2 if par.prior_std else 0.0
+                           for par in self.parameters])
+        return mean, weight
+
+    # -- matrices ------------------------------------------------------------------
+    def _evaluate(self, theta):
+        values = dict(zip(self.names, (float(t) for t in theta)))
+        index = {name: i for i, name in enumerate(self.names)}
+        out = {}
+        for key, mat in self.matrices.items():
+            try:
+                out[key] = mat.evaluate(values, index, self.p)
+            except ExprError as exc:
+                raise InputError(self.source, f"matrices.{key}", f"{exc} at θ = {values}") from None
+        return out
+
+    def _augmented(self, mats):
+        n, nu, nq = self.n, len(self.inputs), len(self.noises)
+        size = n + nu + nq
+        Mc = np.zeros((size, size))
+        Mc[:n, :n] = mats["A"]
+        Mc[:n, n:n + nu] = mats["B"]
+        Mc[:n, n + nu:] = mats["B_w"]
+        return Mc * self.dt
+
+    def system(self, theta, jacobians=False):
+        """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE.
+
+        Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (MATH §1); ∂/∂θ_i through
+        ``expm_frechet(Mc, ∂Mc/∂θ_i)`` (p calls; only the ML and augmented methods need them).
+        """
+        ev = self._evaluate(theta)
+        vals = {k: v for k, (v, _) in ev.items()}
+        jacs = {k: j for k, (_, j) in ev.items()}
+        if self.time == "continuous":
+            n, nu = self.n, len(self.inputs)
+            Mc = self._augmented(vals)
+            E = expm(Mc)
+            vals = {"Phi": E[:n, :n], "Gamma_u": E[:n, n:n + nu], "Gamma_w": E[:n, n + nu:],
+                    "H": vals["H"], "D": vals["D"]}
+            if jacobians:
+                dE = np.zeros((self.p,) + E.shape)
+                for i in range(self.p):
+                    dM = self._augmented({"A": jacs["A"][i], "B": jacs["B"][i],
+                                          "B_w": jacs["B_w"][i]})
+                    if np.any(dM):
+                        dE[i] = expm_frechet(Mc, dM, compute_expm=False)
+                jacs = {"Phi": dE[:, :n, :n], "Gamma_u": dE[:, :n, n:n + nu],
+                        "Gamma_w": dE[:, :n, n + nu:], "H": jacs["H"], "D": jacs["D"]}
+        sys_ = System(*(np.ascontiguousarray(vals[k]) for k in DISCRETE), self.Q, self.R)
+        if jacobians:
+            return sys_, {k: jacs[k] for k in DISCRETE}
+        return sys_
+
+    def pull_back(self, theta, G):
+        """∂J/∂θ_i = Σ_X ⟨G_X, ∂X/∂θ_i⟩_F for the discrete gradient matrices G (MATH §2).
+
+        Continuous time: G_Mc = expm_frechet(Mcᵀ, G_E) (adjoint of the Fréchet derivative),
+        then G_A = dt·G_Mc[:n, :n], G_B, G_Bw the next blocks — one call for all parameters.
+        """
+        ev = self._evaluate(theta)
+        if self.time == "continuous":
+            n, nu = self.n, len(self.inputs)
+            Mc = self._augmented({k: ev[k][0] for k in ("A", "B", "B_w")})
+            GE = np.zeros_like(Mc)
+            GE[:n, :n] = G["Phi"]
+            GE[:n, n:n + nu] = G["Gamma_u"]
+            GE[:n, n + nu:] = G["Gamma_w"]
+            L = expm_frechet(Mc.T, GE, compute_expm=False) * self.dt
+            G = {"A": L[:n, :n], "B": L[:n, n:n + nu], "B_w": L[:n, n + nu:],
+                 "H": G["H"], "D": G["D"]}
+        grad = np.zeros(self.p)
+        for key, (_, jac) in ev.items():
+            if jac.size:
+                grad += np.tensordot(jac, G[key], axes=([1, 2], [0, 1]))
+        return grad
+
+
+# -- loading ---------------------------------------------------------------------------
+
+def _names(src, doc, key, required=True):
+    val = doc.get(key, [] if not required else None)
+    if val is None:
+        raise InputError(src, key, "missing (a list of names)")
+    if not isinstance(val, list) or not all(isinstance(v, str) and v for v in val):
+        raise InputError(src, key, "must be a list of non-empty names")
+    if len(set(val)) != len(val):
+        raise InputError(src, key, "names repeat")
+    return tuple(val)
+
+
+def _number(src, fld, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(src, fld, f"must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise InputError(src, fld, f"must be finite, got {value!r}")
+    return float(value)
+
+
+def _numeric_matrix(src, fld, value, rows, cols, symmetric_pd=False, allow_diffuse=False):
+    if allow_diffuse and value == "diffuse":
+        return None
+    if isinstance(value, dict):
+        if set(value) != {"diag"}:
+            raise InputError(src, fld, "a table here must be { diag = [...] }")
+        diag = value["diag"]
+        if not isinstance(diag, list) or len(diag) != rows:
+            raise InputError(src, fld, f"diag must list {rows} numbers")
+        mat = np.diag([_number(src, fld, d) for d in diag])
+    else:
+        if not isinstance(value, list) or len(value) != rows or not all(
+                isinstance(r, list) and len(r) == cols for r in value):
+            raise InputError(src, fld, f"must be a {rows}x{cols} matrix (list of rows)")
+        mat = np.array([[_number(src, fld, v) for v in r] for r in value], dtype=float).reshape(
+            rows, cols)
+    if symmetric_pd and rows:
+        if not np.allclose(mat, mat.T, rtol=1e-12, atol=1e-14):
+            raise InputError(src, fld, "must be symmetric")
+        try:
+            np.linalg.cholesky(mat)
+        except np.linalg.LinAlgError:
+            raise InputError(src, fld, "must be positive definite") from None
+    return mat
+
+
+def _expr_matrix(src, fld, value, rows, cols):
+    if value is None:
+        return _Matrix(np.zeros((rows, cols)), ())
+    if not isinstance(value, list) or len(value) != rows or not all(
+            isinstance(r, list) and len(r) == cols for r in value):
+        raise InputError(src, fld, f"must be a {rows}x{cols} matrix (list of rows)")
+    const = np.zeros((rows, cols))
+    entries = []
+    for r, row in enumerate(value):
+        for c, v in enumerate(row):
+            where = f"{fld}[{r}][{c}]"
+            if isinstance(v, str):
+                try:
+                    ex = Expr(v)
+                except ExprError as exc:
+                    raise InputError(src, where, f"{exc} in {v!r}") from None
+                entries.append((r, c, ex))
+            else:
+                const[r, c] = _number(src, where, v)
+    return _Matrix(const, tuple(entries))
+
+
+def _parameter(src, name, spec):
+    fld = f"parameters.{name}"
+    if not isinstance(spec, dict) or "initial" not in spec:
+        raise InputError(src, fld, "must be a table with an 'initial' value")
+    unknown = set(spec) - PARAM_KEYS
+    if unknown:
+        raise InputError(src, fld, f"unknown key {sorted(unknown)[0]!r}")
+    vals = {k: _number(src, f"{fld}.{k}", v) if k not in ("lower", "upper") else
+            float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else
+            _number(src, f"{fld}.{k}", v) for k, v in spec.items()}
+    par = Parameter(name=name, **vals)
+    if (par.prior_std is None) != (par.prior_mean is None):
+        raise InputError(src, fld, "prior_mean and prior_std go together")
+    if par.prior_std is not None and par.prior_std <= 0:
+        raise InputError(src, f"{fld}.prior_std", "must be positive")
+    if not par.lower <= par.initial <= par.upper:
+        raise InputError(src, f"{fld}.initial", "outside [lower, upper]")
+    return par
+
+
+def model_from_dict(doc, source="<model>"):
+    """Validate a parsed model document (CONTRACT §1) and build the :class:`Model`."""
+    src = source
+    unknown = set(doc) - TOP_KEYS
+    if unknown:
+        raise InputError(src, sorted(unknown)[0], "unknown key")
+    name = doc.get("name", Path(src).stem)
+    time = doc.get("time", "discrete")
+    if time not in ("discrete", "continuous"):
+        raise InputError(src, "time", f"must be 'discrete' or 'continuous', got {time!r}")
+    if "dt" in doc:
+        dt = _number(src, "dt", doc["dt"])
+        if dt <= 0:
+            raise InputError(src, "dt", "must be positive")
+    elif time == "continuous":
+        raise InputError(src, "dt", "required for a continuous-time model")
+    else:
+        dt = 1.0
+    states = _names(src, doc, "states")
+    if not states:
+        raise InputError(src, "states", "at least one state is needed")
+    inputs = _names(src, doc, "inputs", required=False)
+    outputs = _names(src, doc, "outputs")
+    if not outputs:
+        raise InputError(src, "outputs", "at least one output is needed")
+    noises = _names(src, doc, "noises", required=False)
+    clash = set(inputs) & set(outputs)
+    if clash:
+        raise InputError(src, "outputs", f"{sorted(clash)[0]!r} is also an input")
+    n, nu, m, nq = len(states), len(inputs), len(outputs), len(noises)
+
+    keys = DISCRETE if time == "discrete" else CONTINUOUS
+    shapes = dict(zip(keys, ((n, n), (n, nu), (n, nq), (m, n), (m, nu))))
+    mats_doc = doc.get("matrices", {})
+    if not isinstance(mats_doc, dict):
+        raise InputError(src, "matrices", "must be a table")
+    for k in mats_doc:
+        if k not in keys:
+            raise InputError(src, f"matrices.{k}", f"unknown matrix for a {time} model "
+                                                   f"(expected {', '.join(keys)})")
+    matrices = {k: _expr_matrix(src, f"matrices.{k}", mats_doc.get(k), *shapes[k]) for k in keys}
+
+    noise = doc.get("noise", {})
+    if not isinstance(noise, dict) or set(noise) - {"Q", "R"}:
+        raise InputError(src, "noise", "must be a table with Q and R")
+    if nq and "Q" not in noise:
+        raise InputError(src, "noise.Q", "required when noises are declared")
+    Q = (_numeric_matrix(src, "noise.Q", noise["Q"], nq, nq, symmetric_pd=True)
+         if nq else np.zeros((0, 0)))
+    if "R" not in noise:
+        raise InputError(src, "noise.R", "missing")
+    R = _numeric_matrix(src, "noise.R", noise["R"], m, m, symmetric_pd=True)
+
+    init = doc.get("initial_state", {})
+    if not isinstance(init, dict) or set(init) - {"mean", "covariance"}:
+        raise InputError(src, "initial_state", "must be a table with mean and covariance")
+    mean = init.get("mean", [0.0] * n)
+    if not isinstance(mean, list) or len(mean) != n:
+        raise InputError(src, "initial_state.mean", f"must list {n} numbers")
+    x0 = np.array([_number(src, "initial_state.mean", v) for v in mean])
+    cov = init.get("covariance", "diffuse")
+    P0 = _numeric_matrix(src, "initial_state.covariance", cov, n, n, allow_diffuse=True)
+    if P0 is not None and np.any(P0):  # all zeros: the initial state is known exactly
+        P0 = _numeric_matrix(src, "initial_state.covariance", cov, n, n, symmetric_pd=True)
+
+    pars_doc = doc.get("parameters", {})
+    if not isinstance(pars_doc, dict):
+        raise InputError(src, "parameters", "must be a table")
+    parameters = tuple(_parameter(src, k, v) for k, v in pars_doc.items())
+    declared = {par.name for par in parameters}
+    used = set()
+    for key, mat in matrices.items():
+        for r, c, ex in mat.entries:
+            missing = ex.names - declared
+            if missing:
+                raise InputError(src, f"matrices.{key}[{r}][{c}]",
+                                 f"parameter {sorted(missing)[0]!r} is not declared")
+            used |= ex.names
+    if declared - used:
+        raise InputError(src, f"parameters.{sorted(declared - used)[0]}",
+                         "declared but used in no matrix")
+    model = Model(name=str(name), time=time, dt=dt, states=states, inputs=inputs,
+                  outputs=outputs, noises=noises, matrices=matrices, Q=Q, R=R, x0=x0, P0=P0,
+                  parameters=parameters, source=src,
+                  extra={k: doc[k] for k in ("simulation", "variants") if k in doc})
+    model.system(model.theta0)  # expressions must evaluate at the start values
+    return model
+
+
+def load_model(path):
+    """Read and validate a model (or scenario) TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(path, "", f"cannot read: {exc.strerror}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, "", f"TOML syntax: {exc}") from None
+    return model_from_dict(doc, source=str(path))

@@ -1,0 +1,223 @@
+"""Quasi-Newton machinery: rank-two inverse update (paper App. B, eq. B4), Wolfe line search,
+the paper's stopping rule, and the Gauss–Newton step with step halving (MATH §3)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def bfgs_inverse_update(Hk, p, q):
+    """Eq. B4: H + (1 + qᵀHq/pᵀq) ppᵀ/pᵀq − (p qᵀH + H q pᵀ)/pᵀq; unchanged if pᵀq ≤ 0."""
+    pq = float(p @ q)
+    if not pq > 1e-300 * max(1.0, float(p @ p)):
+        return Hk, False
+    Hq = Hk @ q
+    H = Hk + (1.0 + q @ Hq / pq) * np.outer(p, p) / pq - (np.outer(p, Hq) + np.outer(Hq, p)) / pq
+    return 0.5 * (H + H.T), True
+
+
+def four_digits_unchanged(j_old, j_new):
+    """The paper's rule (§III): J agrees to four significant digits between iterations,
+    read as |ΔJ| below half a unit of J's fourth significant digit."""
+    if not (math.isfinite(j_old) and math.isfinite(j_new)):
+        return False
+    scale = abs(j_new) if j_new != 0.0 else abs(j_old)
+    if scale == 0.0:
+        return True
+    unit = 10.0 ** (math.floor(math.log10(scale)) - 3)
+    return abs(j_new - j_old) < 0.5 * unit
+
+
+def converged_by(j_old, j_new, tol):
+    """``tol`` None: the paper's rule; else relative change of J below ``tol``."""
+    if tol is None:
+        return four_digits_unchanged(j_old, j_new)
+    return abs(j_new - j_old) <= tol * max(abs(j_new), 1e-300)
+
+
+@dataclass
+class LineSearchResult:
+    alpha: float
+    f: float
+    g: np.ndarray | None
+    evaluations: int
+    ok: bool
+
+
+def _cubic_min(a, fa, da, b, fb, db):
+    """Minimizer of the cubic interpolating (a, fa, da), (b, fb, db); None if undefined."""
+    d1 = da + db - 3.0 * (fa - fb) / (a - b)
+    disc = d1 * d1 - da * db
+    if disc < 0:
+        return None
+    d2 = math.copysign(math.sqrt(disc), b - a)
+    denom = db - da + 2.0 * d2
+    if denom == 0:
+        return None
+    return b - (b - a) * (db + d2 - d1) / denom
+
+
+def wolfe_line_search(evaluate, theta, direction, f0, g0, alpha0=1.0, max_alpha=math.inf,
+                      c1=1e-4, c2=0.9, max_evals=30):
+    """Strong-Wolfe line search (Nocedal & Wright, Alg. 3.5–3.6, cubic interpolation).
+
+    ``evaluate(θ)`` returns (J, ∇J); a non-finite J at a trial point makes the search back
+    off (α ← α/10). Each evaluation is one pass of the calling method, counted by it.
+    The result is the best point found with J < J(0); ``ok`` says whether it met Wolfe.
+    """
+    d0 = float(g0 @ direction)
+    if not d0 < 0:
+        return LineSearchResult(0.0, f0, g0, 0, False)
+    evals = 0
+    best = [0.0, f0, g0]
+
+    def phi(a):
+        nonlocal evals
+        evals += 1
+        f, g = evaluate(theta + a * direction)
+        if not math.isfinite(f) or g is None or not np.all(np.isfinite(g)):
+            return (a, math.inf, None, math.nan)
+        if f < best[1]:
+            best[:] = [a, f, g]
+        return (a, f, g, float(g @ direction))
+
+    def done(ok):
+        return LineSearchResult(best[0], best[1], best[2], evals, ok and best[0] > 0)
+
+    def wolfe(pt):
+        return pt[1] <= f0 + c1 * pt[0] * d0 and abs(pt[3]) <= -c2 * d0
+
+    prev = (0.0, f0, g0, d0)
+    a = min(alpha0, max_alpha)
+    while evals < max_evals:
+        cur = phi(a)
+        if not math.isfinite(cur[1]):
+            a = prev[0] + 0.1 * (a - prev[0])
+            continue
+        if cur[1] > f0 + c1 * a * d0 or (prev[0] > 0 and cur[1] >= prev[1]):
+            return done(_zoom(phi, prev, cur, f0, d0, c1, wolfe, evals, max_evals))
+        if wolfe(cur):
+            return done(True)
+        if cur[3] >= 0:
+            return done(_zoom(phi, cur, prev, f0, d0, c1, wolfe, evals, max_evals))
+        if a >= max_alpha:
+            return done(True)
+        prev = cur
+        a = min(2.0 * a, max_alpha)
+    return done(False)
+
+
+def _zoom(phi, lo, hi, f0, d0, c1, wolfe, evals, max_evals):
+    """Shrink [lo, hi] (lo: lower J, satisfies sufficient decrease) to a Wolfe point."""
+    for _ in range(max_evals - evals):
+        a = None
+        if math.isfinite(hi[1]) and math.isfinite(hi[3]):
+            a = _cubic_min(lo[0], lo[1], lo[3], hi[0], hi[1], hi[3])
+        left, right = min(lo[0], hi[0]), max(lo[0], hi[0])
+        if a is None or not left + 0.1 * (right - left) <= a <= right - 0.1 * (right - left):
+            a = 0.5 * (lo[0] + hi[0])
+        cur = phi(a)
+        if not math.isfinite(cur[1]) or cur[1] > f0 + c1 * a * d0 or cur[1] >= lo[1]:
+            hi = cur
+        else:
+            if wolfe(cur):
+                return True
+            if cur[3] * (hi[0] - lo[0]) >= 0:
+                hi = lo
+            lo = cur
+        if abs(hi[0] - lo[0]) <= 1e-14 * max(1.0, abs(lo[0])):
+            break
+    return False
+
+
+@dataclass
+class QuasiNewtonRun:
+    theta: np.ndarray
+    cost: float
+    gradient: np.ndarray
+    inverse_hessian: np.ndarray
+    trace: list
+    iterations: int
+    converged: bool
+    message: str
+
+
+def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None):
+    """Paper eq. 10 with the rank-two update (B4): θ ← θ − α H ∇J, H_0 = I.
+
+    ``evaluate(θ)`` → (J, ∇J) (J = inf where the model cannot be evaluated);
+    ``max_step(θ, d)`` bounds α (parameter bounds); ``iteration`` builds a trace entry.
+    Stops by :func:`converged_by` on J.
+    """
+    from .result import Iteration
+    iteration = iteration or Iteration
+    theta = np.array(theta0, dtype=float)
+    f, g = evaluate(theta)
+    if not math.isfinite(f) or not np.all(np.isfinite(g)):
+        return QuasiNewtonRun(theta, f, g, np.eye(theta.size), [iteration(0, f, theta, g)], 0,
+                              False, "cost or gradient not finite at the start values")
+    Hk = np.eye(theta.size)
+    trace = [iteration(0, f, theta.copy(), g.copy())]
+    message = f"reached max_iter = {max_iter}"
+    converged = False
+    it = 0
+    while it < max_iter:
+        d = -Hk @ g
+        if not g @ d < 0:
+            Hk = np.eye(theta.size)
+            d = -g
+        if not np.any(d):
+            converged, message = True, "gradient is zero"
+            break
+        limit = max_step(theta, d) if max_step else math.inf
+        ls = wolfe_line_search(evaluate, theta, d, f, g, max_alpha=limit)
+        if ls.alpha == 0.0 and not np.array_equal(Hk, np.eye(theta.size)):
+            Hk = np.eye(theta.size)  # a stale H: restart once in the steepest-descent direction
+            ls = wolfe_line_search(evaluate, theta, -g, f, g,
+                                   max_alpha=max_step(theta, -g) if max_step else math.inf)
+            d = -g
+        if ls.alpha == 0.0:
+            message = "line search found no lower cost"
+            converged = False
+            break
+        it += 1
+        step = ls.alpha * d
+        theta_new = theta + step
+        g_new = ls.g
+        Hk, _ = bfgs_inverse_update(Hk, step, g_new - g)
+        trace.append(iteration(it, ls.f, theta_new.copy(), g_new.copy()))
+        done = converged_by(f, ls.f, tol)
+        theta, f, g = theta_new, ls.f, g_new
+        if done:
+            converged = True
+            message = ("J unchanged in four significant digits" if tol is None
+                       else f"relative change of J below tol = {tol:g}")
+            break
+    if converged and not np.all(np.isfinite(theta)):
+        converged, message = False, "non-finite estimates"
+    return QuasiNewtonRun(theta, f, g, Hk, trace, it, converged, message)
+
+
+def hessian_by_differences(gradient, theta, rel_step=1e-5):
+    """∇²J by central differences of the exact gradient (2p gradient evaluations)."""
+    p = theta.size
+    Hs = np.zeros((p, p))
+    for j in range(p):
+        h = rel_step * max(1.0, abs(theta[j]))
+        e = np.zeros(p)
+        e[j] = h
+        Hs[:, j] = (gradient(theta + e) - gradient(theta - e)) / (2 * h)
+    return 0.5 * (Hs + Hs.T)
+
+
+def crb_from_information(M):
+    """sqrt(diag(M⁻¹)) by Cholesky; inf where M is not positive definite (eq. 36)."""
+    from scipy.linalg import cho_factor, cho_solve
+    try:
+        c = cho_factor(M)
+    except np.linalg.LinAlgError:
+        return np.full(M.shape[0], math.inf), False
+    cov = cho_solve(c, np.eye(M.shape[0]))
+    return np.sqrt(np.clip(np.diag(cov), 0, None)), True

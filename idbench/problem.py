@@ -1,0 +1,44 @@
+"""A model and a dataset, as every method sees them; counts passes through the data."""
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+
+class Problem:
+    """θ-independent pieces shared by the methods: x̄_0, P_0⁻¹, the θ prior, the weights.
+
+    ``passes`` counts passes through the data by kind; methods increment it, the harness
+    reads it.
+    """
+
+    def __init__(self, model, dataset):
+        self.model = model
+        self.dataset = dataset
+        n = model.n
+        self.x0bar = model.x0
+        self.x0_known = model.P0 is not None and not np.any(model.P0)
+        self.P0inv = (None if model.P0 is None or self.x0_known else
+                      cho_solve(cho_factor(model.P0), np.eye(n)))
+        self.prior_mean, self.prior_weight = model.prior()
+        self.passes = Counter()
+
+    def prior_term(self, theta):
+        """½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) and its gradient (Θ diagonal, 0 weight without prior)."""
+        d = theta - self.prior_mean
+        return 0.5 * float(np.sum(self.prior_weight * d * d)), self.prior_weight * d
+
+    def bounds(self):
+        lo = np.array([p.lower for p in self.model.parameters])
+        hi = np.array([p.upper for p in self.model.parameters])
+        return lo, hi
+
+    def max_step(self, theta, direction):
+        """Largest α with θ + α d inside [lower, upper] (∞ without bounds)."""
+        lo, hi = self.bounds()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            up = np.where(direction > 0, (hi - theta) / direction, np.inf)
+            dn = np.where(direction < 0, (lo - theta) / direction, np.inf)
+        return float(min(np.min(up, initial=np.inf), np.min(dn, initial=np.inf)))

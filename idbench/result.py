@@ -1,0 +1,60 @@
+"""Immutable results of an identification run (what every method returns)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Iteration:
+    """One entry of the trace: the iteration number, J, θ and ∇J after that iteration."""
+    iteration: int
+    cost: float
+    theta: np.ndarray
+    gradient: np.ndarray
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Estimates θ̂ with Cramér–Rao bounds, the per-iteration trace and pass counts.
+
+    ``passes`` counts passes through the data by kind (e.g. ``smoother``, ``filter``,
+    ``sensitivity``); ``gradient_passes`` is the number of passes one gradient costs.
+    """
+    method: str
+    names: tuple
+    estimates: np.ndarray
+    crb: np.ndarray
+    cost: float
+    converged: bool
+    iterations: int
+    trace: tuple
+    passes: dict
+    gradient_passes: int
+    initial_states: tuple = ()
+    message: str = ""
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.converged and not np.all(np.isfinite(self.estimates)):
+            object.__setattr__(self, "converged", False)
+            object.__setattr__(self, "message", "non-finite estimates; " + self.message)
+
+    def to_json(self):
+        """The JSON object of CONTRACT §3 (non-finite numbers become null)."""
+        def num(v):
+            v = float(v)
+            return v if math.isfinite(v) else None
+        return {
+            "method": self.method,
+            "converged": bool(self.converged),
+            "iterations": int(self.iterations),
+            "cost": num(self.cost),
+            "parameters": {n: {"estimate": num(e), "crb": num(c)}
+                           for n, e, c in zip(self.names, self.estimates, self.crb)},
+            "initial_states": [[num(v) for v in x] for x in self.initial_states],
+            "passes": {k: int(v) for k, v in self.passes.items()},
+            "message": self.message,
+        }

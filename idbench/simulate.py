@@ -1,0 +1,199 @@
+"""Scenarios: a model file plus what it takes to simulate it (truth, inputs, noise, seeds),
+and variants that change only what the identification assumes (e.g. a wrong Q)."""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data import Dataset, make_maneuver
+from .errors import InputError
+from .model import model_from_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO_DIRS = [ROOT / "scenarios"]
+
+
+# -- input designs ------------------------------------------------------------------------
+
+def input_design(spec, N, where):
+    """One input channel: doublet, 3211, step, pulse, sweep, zero or explicit values."""
+    if not isinstance(spec, dict) or "design" not in spec:
+        raise InputError(where, "design", "an input needs a 'design'")
+    kind = spec["design"]
+    amp = float(spec.get("amplitude", 1.0))
+    start = int(spec.get("start", 0))
+    u = np.zeros(N)
+    if kind == "zero":
+        return u
+    if kind == "values":
+        vals = np.asarray(spec["values"], dtype=float)
+        u[start:start + vals.size] = vals[:max(N - start, 0)]
+        return u
+    if kind == "doublet":
+        w = int(spec.get("width", 10))
+        pattern = [(w, 1.0), (w, -1.0)]
+    elif kind == "3211":
+        w = int(spec.get("width", 1))
+        pattern = [(3 * w, 1.0), (2 * w, -1.0), (w, 1.0), (w, -1.0)]
+    elif kind == "step":
+        pattern = [(N - start, 1.0)]
+    elif kind == "pulse":
+        pattern = [(int(spec.get("width", 1)), 1.0)]
+    elif kind == "sweep":
+        t = np.arange(N - start)
+        f0, f1 = float(spec.get("f0", 0.01)), float(spec.get("f1", 0.2))
+        phase = 2 * math.pi * (f0 * t + 0.5 * (f1 - f0) * t * t / max(N - start, 1))
+        u[start:] = amp * np.sin(phase)
+        return u
+    else:
+        raise InputError(where, "design", f"unknown input design {kind!r}")
+    k = start
+    for length, sign in pattern:
+        u[k:k + length] = sign * amp
+        k += length
+    return u
+
+
+# -- scenarios ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Scenario:
+    """A scenario document; ``model(variant)`` is what identification assumes."""
+    name: str
+    path: str
+    doc: dict
+
+    @property
+    def variants(self):
+        return tuple(self.doc.get("variants", {}) or {"default": {}})
+
+    @property
+    def truth(self):
+        return model_from_dict(self.doc, self.path)
+
+    def model(self, variant=None):
+        doc = copy.deepcopy(self.doc)
+        overrides = self.doc.get("variants", {}).get(variant, {}) if variant else {}
+        _merge(doc, overrides)
+        return model_from_dict(doc, self.path)
+
+    def simulate(self, seed=None):
+        """Dataset simulated from the truth (θ_true, the file's Q and R), seeded."""
+        sim = self.doc.get("simulation", {})
+        seed = int(sim.get("seed", 0) if seed is None else seed)
+        truth = self.truth
+        theta = truth.theta_true
+        if theta is None:
+            raise InputError(self.path, "parameters", "every parameter needs a 'true' value")
+        system = truth.system(theta)
+        mans = sim.get("maneuvers") or [{"name": "maneuver"}]
+        out = []
+        for j, spec in enumerate(mans):
+            N = int(spec.get("samples", sim.get("samples", 100)))
+            u = np.column_stack([input_design(spec.get("inputs", {}).get(name, {"design": "zero"}),
+                                              N, self.path) for name in truth.inputs]) \
+                if truth.inputs else np.zeros((N, 0))
+            x0 = np.asarray(spec.get("initial_state", sim.get("initial_state", truth.x0)), float)
+            rng = np.random.default_rng(np.random.SeedSequence([seed, j]))
+            z = simulate_outputs(system, u, x0, rng)
+            for k in spec.get("unmeasured", sim.get("unmeasured", [])):
+                z[k, :] = np.nan
+            out.append(make_maneuver(u, z, name=spec.get("name", f"maneuver{j + 1}")))
+        weights = [float(s.get("weight", 1.0)) for s in mans]
+        return Dataset.of(out, weights)
+
+
+def simulate_outputs(system, u, x0, rng):
+    """z_k = H x_k + D u_k + v_k with x_{k+1} = Φx_k + Γu u_k + Γw w_k (MATH §1)."""
+    N = u.shape[0]
+    n, q, m = system.Phi.shape[0], system.Gamma_w.shape[1], system.H.shape[0]
+    Lq = np.linalg.cholesky(system.Q) if q else np.zeros((0, 0))
+    Lr = np.linalg.cholesky(system.R)
+    w = rng.standard_normal((N, q)) @ Lq.T
+    v = rng.standard_normal((N, m)) @ Lr.T
+    x = np.array(x0, dtype=float).reshape(n)
+    z = np.empty((N, m))
+    for k in range(N):
+        z[k] = system.H @ x + system.D @ u[k] + v[k]
+        x = system.Phi @ x + system.Gamma_u @ u[k] + system.Gamma_w @ w[k]
+    return z
+
+
+def _merge(doc, overrides):
+    for key, val in overrides.items():
+        if isinstance(val, dict) and isinstance(doc.get(key), dict):
+            _merge(doc[key], val)
+        else:
+            doc[key] = val
+
+
+def find_scenario(name):
+    """A scenario by name (scenarios/NAME.toml) or path."""
+    path = Path(name)
+    if not path.suffix:
+        for folder in SCENARIO_DIRS:
+            if (folder / f"{name}.toml").exists():
+                path = folder / f"{name}.toml"
+                break
+    if not path.exists():
+        raise InputError(name, "", f"no such scenario (known: {', '.join(list_scenarios())})")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, "", f"TOML syntax: {exc}") from None
+    return Scenario(doc.get("name", path.stem), str(path), doc)
+
+
+def list_scenarios():
+    return sorted(p.stem for folder in SCENARIO_DIRS for p in folder.glob("*.toml"))
+
+
+# -- writing model files ------------------------------------------------------------------
+
+def toml_dumps(doc):
+    """A small TOML writer for model documents (scalars, arrays, nested tables)."""
+    lines, tables = [], []
+    for key, val in doc.items():
+        if isinstance(val, dict):
+            tables.append((key, val))
+        else:
+            lines.append(f"{_key(key)} = {_value(val)}")
+    for key, val in tables:
+        lines.append("")
+        lines.append(f"[{_key(key)}]")
+        for k, v in val.items():
+            lines.append(f"{_key(k)} = {_value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def _key(k):
+    return k if k.replace("_", "").replace("-", "").isalnum() else f'"{k}"'
+
+
+def _value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def model_document(scenario, variant=None):
+    """The model file a user would write for this scenario (its simulation keys dropped)."""
+    doc = copy.deepcopy(scenario.doc)
+    if variant:
+        _merge(doc, doc.get("variants", {}).get(variant, {}))
+    doc.pop("simulation", None)
+    doc.pop("variants", None)
+    return doc

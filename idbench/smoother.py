@@ -1,0 +1,139 @@
+"""The smoothing engine in Python: patterns, steady state, gradient matrices (MATH §2)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_discrete_are
+
+from . import kernels
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """Smoothed solution of one maneuver at fixed θ (MATH §2).
+
+    x (N, n) smoothed states; w (N-1, q) smoothed process noise; lam (N, n) multipliers
+    λ_k = ∇V_k(x̂_k); r (N, m) weighted residuals R⁻¹ν̂_k (0 where missing); cost J*.
+    """
+    x: np.ndarray
+    w: np.ndarray
+    lam: np.ndarray
+    r: np.ndarray
+    cost: float
+
+
+def patterns(mask):
+    """(pattern index per sample, -1 where nothing is measured; the distinct masks)."""
+    key = mask.tobytes(), mask.shape
+    return _patterns(key)
+
+
+@lru_cache(maxsize=64)
+def _patterns(key):
+    raw, shape = key
+    mask = np.frombuffer(raw, dtype=bool).reshape(shape)
+    if mask.all():
+        return np.zeros(shape[0], dtype=np.int64), np.ones((1, shape[1]), dtype=bool)
+    uniq, inv = np.unique(mask, axis=0, return_inverse=True)
+    inv = inv.reshape(-1).astype(np.int64)
+    empty = ~uniq.any(axis=1)
+    inv[empty[inv]] = -1
+    return inv, uniq
+
+
+def pattern_matrices(H, R, masks):
+    """W_p = H_sᵀR_s⁻¹H_s, L_p = HᵀR̃_p, R̃_p (R_s⁻¹ embedded), for each mask (Cholesky)."""
+    P, m = masks.shape
+    n = H.shape[1]
+    Rt = np.zeros((P, m, m))
+    for p, sel in enumerate(masks):
+        idx = np.flatnonzero(sel)
+        if idx.size:
+            Rt[p][np.ix_(idx, idx)] = cho_solve(cho_factor(R[np.ix_(idx, idx)]), np.eye(idx.size))
+    L = np.einsum("ji,pjk->pik", H, Rt) if P else np.zeros((0, n, m))
+    W = np.einsum("pik,kj->pij", L, H)
+    return np.ascontiguousarray(W), np.ascontiguousarray(L), Rt
+
+
+def _spd_inverse(A):
+    return cho_solve(cho_factor(A), np.eye(A.shape[0]))
+
+
+def steady_gains(system, W):
+    """S∞ = S_{k|k} from the control-form DARE  X = W + ΦᵀXΦ − ΦᵀXΓw(Q⁻¹+ΓwᵀXΓw)⁻¹ΓwᵀXΦ.
+
+    Returns (S∞, K_w = C∞⁻¹Γwᵀ, K_B = K_w S∞, F = Φᵀ(I − Γw K_B)ᵀ).
+    """
+    Phi, Gw = system.Phi, system.Gamma_w
+    if Gw.shape[1] == 0:
+        raise ValueError("the steady-state smoother needs process noise")
+    Qinv = _spd_inverse(system.Q)
+    S = solve_discrete_are(Phi, Gw, W, Qinv)
+    S = 0.5 * (S + S.T)
+    C = Qinv + Gw.T @ S @ Gw
+    Kw = cho_solve(cho_factor(C), Gw.T)
+    KB = Kw @ S
+    F = Phi.T @ (np.eye(Phi.shape[0]) - Gw @ KB).T
+    return S, Kw, KB, F
+
+
+def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
+    """Backward information filter + forward smoother of MATH §2 on one maneuver.
+
+    ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
+    uses the limit S∞ of the backward Riccati recursion everywhere (an approximation near
+    the record's ends).
+    """
+    pat, masks = patterns(maneuver.mask)
+    W, L, Rt = pattern_matrices(system.H, system.R, masks)
+    return smooth_arrays(system.Phi[None], system.Gamma_u, system.Gamma_w, system.H[None],
+                         system.D, system.Q, W, L, Rt, pat, maneuver.u, maneuver.z,
+                         x0bar, P0inv, steady=steady, system=system, x0_known=x0_known)
+
+
+def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
+                  system=None, x0_known=False):
+    """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother)."""
+    N = z.shape[0]
+    n, q, m = Phis.shape[1], Gw.shape[1], z.shape[1]
+    Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
+    wB = np.zeros((max(N - 1, 0), q))
+    if steady:
+        W_full = system.H.T @ cho_solve(cho_factor(system.R), system.H)
+        S, Kw, KB1, F = steady_gains(system, W_full)
+        y0 = kernels.backward_information_steady(Phis[0], Gu, Kw, F, S, L, pat, D, u, z, wB)
+        S0 = S
+        KB = KB1[None]
+    else:
+        KB = np.zeros((max(N - 1, 0), q, n))
+        S0, y0 = kernels.backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB)
+    if x0_known:
+        x0 = np.array(x0bar, dtype=float)
+    else:  # x̂_0 = (S_{0|0} + P_0⁻¹)⁻¹ (y_{0|0} + P_0⁻¹ x̄_0)
+        A = S0 + (P0inv if P0inv is not None else 0.0)
+        b = y0 + (P0inv @ x0bar if P0inv is not None else 0.0)
+        try:
+            x0 = cho_solve(cho_factor(0.5 * (A + A.T)), b)
+        except np.linalg.LinAlgError:
+            raise np.linalg.LinAlgError("initial state not determined by the data (diffuse "
+                                        "prior and S_{0|0} singular)") from None
+    xs = np.empty((N, n))
+    ws = np.empty((max(N - 1, 0), q))
+    lam = np.empty((N, n))
+    r = np.empty((N, m))
+    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0,
+                                    xs, ws, lam, r)
+    if P0inv is not None:
+        d = xs[0] - x0bar
+        cost += 0.5 * d @ P0inv @ d
+    return Smoothed(xs, ws, lam, r, float(cost))
+
+
+def gradient_matrices(sm, u):
+    """G_Φ = Σλ_{k+1}x̂_kᵀ, G_Γu = Σλ_{k+1}u_kᵀ, G_Γw = Σλ_{k+1}ŵ_kᵀ, G_H = −Σ r_k x̂_kᵀ,
+    G_D = −Σ r_k u_kᵀ (MATH §2, paper eq. 7): one matrix product each over the record."""
+    lam1 = sm.lam[1:]
+    return {"Phi": lam1.T @ sm.x[:-1], "Gamma_u": lam1.T @ u[:-1], "Gamma_w": lam1.T @ sm.w,
+            "H": -sm.r.T @ sm.x, "D": -sm.r.T @ u}

@@ -1,0 +1,81 @@
+"""Smoothing identification (the paper's §II, §IV; MATH §2).
+
+One backward-information-filter / forward-smoother pass per maneuver gives J* and, through
+the envelope theorem (paper eq. 7), the gradient for every parameter at once; θ is updated
+by the rank-two (BFGS) quasi-Newton method from H_0 = I (eq. 10, App. B).
+"""
+import numpy as np
+
+from idbench.method import Method, Option
+from idbench.optimize import crb_from_information, hessian_by_differences, quasi_newton
+from idbench.result import FitResult
+from idbench.smoother import gradient_matrices, smooth
+
+
+def cost_and_gradient(problem, theta, steady=False, keep=None):
+    """J_T(θ) = prior + Σ_j α_j J*_j and its gradient (eqs. 7, 37, 40): one smoothing pass
+    per maneuver; the α-weighted G matrices are summed first, so a continuous-time model
+    needs one Fréchet-adjoint call for all maneuvers and parameters."""
+    model = problem.model
+    J, grad = problem.prior_term(theta)
+    try:
+        system = model.system(theta)
+        total = None
+        for man, alpha in zip(problem.dataset.maneuvers, problem.dataset.weights):
+            sm = smooth(system, man, problem.x0bar, problem.P0inv, steady=steady,
+                        x0_known=problem.x0_known)
+            problem.passes["smoother"] += 1
+            if keep is not None:
+                keep.append(sm.x[0])
+            G = gradient_matrices(sm, man.u)
+            J += alpha * sm.cost
+            total = ({k: alpha * v for k, v in G.items()} if total is None else
+                     {k: total[k] + alpha * v for k, v in G.items()})
+        grad = grad + model.pull_back(theta, total)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return np.inf, None
+    if not np.isfinite(J):
+        return np.inf, None
+    return J, grad
+
+
+class SmoothingIdentification(Method):
+    name = "smoothing-id"
+    summary = "smoothing identification: one smoother pass gives all gradients; BFGS (paper)"
+    options = {
+        "steady_state": Option(bool, False, "use the steady-state smoother (S∞ from the DARE)"),
+        "crb": Option(str, "bfgs", "Cramér–Rao bound from the final BFGS matrix (paper eq. 36) "
+                      "or from the Hessian by central differences of the exact gradient",
+                      ("bfgs", "hessian")),
+    }
+
+    def evaluate(self, problem, theta, options):
+        return cost_and_gradient(problem, np.asarray(theta, float), options["steady_state"])
+
+    def fit(self, problem, options):
+        steady = options["steady_state"]
+        run = quasi_newton(lambda th: cost_and_gradient(problem, th, steady),
+                           problem.model.theta0, options["max_iter"], options["tol"],
+                           max_step=problem.max_step)
+        x0s = []
+        cost_and_gradient(problem, run.theta, steady, keep=x0s)
+        message = run.message
+        if options["crb"] == "bfgs":
+            crb = np.sqrt(np.clip(np.diag(run.inverse_hessian), 0, None))
+        else:
+            hess = hessian_by_differences(
+                lambda th: _gradient_or_nan(problem, th, steady), run.theta)
+            crb, ok = crb_from_information(hess)
+            if not ok:
+                message += "; Hessian not positive definite: CRB infinite"
+        return FitResult(method=self.name, names=problem.model.names, estimates=run.theta,
+                         crb=crb, cost=run.cost, converged=run.converged,
+                         iterations=run.iterations, trace=tuple(run.trace),
+                         passes=dict(problem.passes),
+                         gradient_passes=len(problem.dataset.maneuvers),
+                         initial_states=tuple(x0s), message=message, options=dict(options))
+
+
+def _gradient_or_nan(problem, theta, steady):
+    _, g = cost_and_gradient(problem, theta, steady)
+    return g if g is not None else np.full(theta.size, np.nan)
