@@ -93,42 +93,68 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
                          x0bar, P0inv, steady=steady, system=system, x0_known=x0_known)
 
 
-def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
-                  system=None, x0_known=False):
-    """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother)."""
+@dataclass(frozen=True)
+class BackwardPass:
+    """What the backward information filter leaves for the forward pass (MATH §2):
+    S_{0|0}, y_{0|0}, the gains K_B(k) (one slice when steady) and w_B(k)."""
+    S0: np.ndarray
+    y0: np.ndarray
+    KB: np.ndarray
+    wB: np.ndarray
+    Qinv: np.ndarray
+
+
+def backward_pass(Phis, Gu, Gw, Q, W, L, pat, D, u, z, steady=False, system=None):
+    """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n)."""
     N = z.shape[0]
-    n, q, m = Phis.shape[1], Gw.shape[1], z.shape[1]
+    n, q = Phis.shape[1], Gw.shape[1]
     Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
     wB = np.zeros((max(N - 1, 0), q))
     if steady:
         W_full = system.H.T @ cho_solve(cho_factor(system.R), system.H)
         S, Kw, KB1, F = steady_gains(system, W_full)
         y0 = kernels.backward_information_steady(Phis[0], Gu, Kw, F, S, L, pat, D, u, z, wB)
-        S0 = S
-        KB = KB1[None]
-    else:
-        KB = np.zeros((max(N - 1, 0), q, n))
-        S0, y0 = kernels.backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB)
+        return BackwardPass(S, y0, KB1[None], wB, Qinv)
+    KB = np.zeros((max(N - 1, 0), q, n))
+    S0, y0 = kernels.backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB)
+    return BackwardPass(S0, y0, KB, wB, Qinv)
+
+
+def initial_state(bp, x0bar, P0inv, x0_known=False):
+    """x̂_0 = (S_{0|0} + P_0⁻¹)⁻¹ (y_{0|0} + P_0⁻¹ x̄_0) (Cholesky); x̄_0 when known."""
     if x0_known:
-        x0 = np.array(x0bar, dtype=float)
-    else:  # x̂_0 = (S_{0|0} + P_0⁻¹)⁻¹ (y_{0|0} + P_0⁻¹ x̄_0)
-        A = S0 + (P0inv if P0inv is not None else 0.0)
-        b = y0 + (P0inv @ x0bar if P0inv is not None else 0.0)
-        try:
-            x0 = cho_solve(cho_factor(0.5 * (A + A.T)), b)
-        except np.linalg.LinAlgError:
-            raise np.linalg.LinAlgError("initial state not determined by the data (diffuse "
-                                        "prior and S_{0|0} singular)") from None
+        return np.array(x0bar, dtype=float)
+    A = bp.S0 + (P0inv if P0inv is not None else 0.0)
+    b = bp.y0 + (P0inv @ x0bar if P0inv is not None else 0.0)
+    try:
+        return cho_solve(cho_factor(0.5 * (A + A.T)), b)
+    except np.linalg.LinAlgError:
+        raise np.linalg.LinAlgError("initial state not determined by the data (diffuse "
+                                    "prior and S_{0|0} singular)") from None
+
+
+def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None):
+    """Forward smoother from x̂_0; J* includes ½(x̂_0−x̄_0)ᵀP_0⁻¹(x̂_0−x̄_0) when P0inv given."""
+    N, n, q, m = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1]
     xs = np.empty((N, n))
     ws = np.empty((max(N - 1, 0), q))
     lam = np.empty((N, n))
     r = np.empty((N, m))
-    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0,
-                                    xs, ws, lam, r)
+    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, bp.Qinv, Rt, pat, u, z, bp.KB, bp.wB,
+                                    x0, xs, ws, lam, r)
     if P0inv is not None:
         d = xs[0] - x0bar
         cost += 0.5 * d @ P0inv @ d
     return Smoothed(xs, ws, lam, r, float(cost))
+
+
+def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
+                  system=None, x0_known=False):
+    """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother)."""
+    bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, D, u, z, steady=steady, system=system)
+    x0 = initial_state(bp, x0bar, P0inv, x0_known)
+    return forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
+                        x0bar=x0bar, P0inv=None if x0_known else P0inv)
 
 
 def gradient_matrices(sm, u):
