@@ -125,7 +125,10 @@ COMMANDS = {"list": cmd_list, "identify": cmd_identify, "simulate": cmd_simulate
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2, one line)
+        return exc.code
     try:
         return COMMANDS[args.command](args)
     except InputError as exc:

@@ -343,7 +343,6 @@ def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
     idx = np.zeros(m, dtype=np.int64)
     Sig = np.zeros((m, m))
     PHt = np.zeros((n, m))
-    K = np.zeros((n, m))
     e = np.zeros(m)
     IKH = np.zeros((n, n))
     T = np.zeros((n, n))

@@ -163,3 +163,17 @@ def gradient_matrices(sm, u):
     lam1 = sm.lam[1:]
     return {"Phi": lam1.T @ sm.x[:-1], "Gamma_u": lam1.T @ u[:-1], "Gamma_w": lam1.T @ sm.w,
             "H": -sm.r.T @ sm.x, "D": -sm.r.T @ u}
+
+
+def kalman(system, maneuver, x0bar, P0):
+    """Time-varying Kalman filter (kernels.kalman_filter) from x̄_0, P_0.
+
+    Returns (x̄_k predicted, x̂_k filtered, ½Σeᵀ Σ⁻¹e, Σ ln|Σ_k|, number of scalar measurements).
+    """
+    N, n = maneuver.N, system.Phi.shape[0]
+    xpred, xfilt = np.empty((N, n)), np.empty((N, n))
+    quad, logdet, count = kernels.kalman_filter(
+        system.Phi, system.Gamma_u, system.Gamma_w, system.H, system.D, system.Q, system.R,
+        maneuver.mask, maneuver.u, maneuver.z, np.asarray(x0bar, float),
+        np.asarray(P0, float), xpred, xfilt)
+    return xpred, xfilt, quad, logdet, count
