@@ -64,50 +64,120 @@ def cholesky_solve_inplace(L, n, b):
                 b[i, c] = s / L[i, i]
 
 
-# -- backward information filter (MATH §2, exact time-varying) ---------------------------
+# -- backward information filter (MATH §2) ----------------------------------------------
 
 
 @njit(cache=True)
-def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB):
-    """Backward information filter, MATH §2: fills K_B(k), w_B(k) for k = 0..N-2.
+def _measurement_part(W, L, p, D, u, z, k, e, y, S, update_S):
+    """y += L_p (z_k − D u_k); S += W_p (the information update of sample k)."""
+    m, n, nu = z.shape[1], y.shape[0], u.shape[1]
+    for i in range(m):
+        s = z[k, i]
+        for j in range(nu):
+            s -= D[i, j] * u[k, j]
+        e[i] = s
+    for i in range(n):
+        s = 0.0
+        for j in range(m):
+            s += L[p, i, j] * e[j]
+        y[i] += s
+        if update_S:
+            for j in range(n):
+                S[i, j] += W[p, i, j]
 
-    ``Phis`` is (1, n, n) for a time-invariant model or (N-1, n, n) with Φ(k) (the
-    linearized augmented system). Returns (S_{0|0}, y_{0|0}). ``pat[k]`` < 0: no measurement.
+
+@njit(cache=True)
+def _y_downdate(Phi, Gu, Gw, KBk, Sk, y, u, k, yp, gy, v):
+    """y_{k-1|k} = Φᵀ(I − Γw K_B)ᵀ (y_{k|k} − S_{k|k} Γu u_{k-1}), in place in y."""
+    n, q, nu = y.shape[0], Gw.shape[1], u.shape[1]
+    for j in range(n):
+        s = 0.0
+        for c in range(nu):
+            s += Gu[j, c] * u[k - 1, c]
+        v[j] = s
+    for i in range(n):
+        s = y[i]
+        for j in range(n):
+            s -= Sk[i, j] * v[j]
+        yp[i] = s
+    for a in range(q):
+        s = 0.0
+        for j in range(n):
+            s += Gw[j, a] * yp[j]
+        gy[a] = s
+    for j in range(n):
+        s = yp[j]
+        for a in range(q):
+            s -= KBk[a, j] * gy[a]
+        v[j] = s
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += Phi[j, i] * v[j]
+        y[i] = s
+
+
+@njit(cache=True)
+def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc,
+                         wB, freeze_tol):
+    """Backward information filter of MATH §2 for k = N−1 … 0.
+
+    Exact and time varying: C = Q⁻¹ + ΓwᵀS_{k|k}Γw, K_B(k−1) = C⁻¹ΓwᵀS_{k|k},
+    w_B(k−1) = C⁻¹Γwᵀy_{k|k}, S_{k−1|k} = Φᵀ(S − SΓw K_B)Φ, y_{k−1|k} as :func:`_y_downdate`.
+    With ``freeze_tol`` > 0 (time-invariant Φ), once S_{k|k} changes by less than
+    freeze_tol·max|S| between two fully measured samples the gains are frozen (KBc, Kwc)
+    and only y is propagated, O(n²) per sample, until a sample that is not fully measured
+    (pattern ≠ ``full``) sends it back to the exact recursion. Gains of exact steps are
+    stored in ``KB[slot[k]]``; ``slot[k]`` = −1 means the frozen gain. ``Phis`` is (1, n, n)
+    or (N−1, n, n) with Φ(k) (the augmented smoother). ``pat[k]`` < 0: nothing measured.
+
+    Returns (S_{0|0}, y_{0|0}, exact steps stored); −1 if ``KB`` ran out of room.
     """
-    N = z.shape[0]
-    n = Phis.shape[1]
-    q = Gw.shape[1]
-    m = z.shape[1]
-    nu = u.shape[1]
+    N, n, q, m = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1]
     S = np.zeros((n, n))
     y = np.zeros(n)
     SG = np.zeros((n, q))
     C = np.zeros((q, q))
     M = np.zeros((n, n))
     T = np.zeros((n, n))
+    Sprev = np.zeros((n, n))
+    Sfrz = np.zeros((n, n))     # frozen S_{k|k}
+    Sfrz_pred = np.zeros((n, n))  # frozen S_{k|k+1}
     yp = np.zeros(n)
     v = np.zeros(n)
     e = np.zeros(m)
     gy = np.zeros(q)
+    can_freeze = freeze_tol > 0.0 and Phis.shape[0] == 1
+    frozen = False
+    have_prev = False
+    used = 0
     for k in range(N - 1, -1, -1):
         p = pat[k]
-        if p >= 0:  # measurement update
-            for i in range(m):
-                s = z[k, i]
-                for j in range(nu):
-                    s -= D[i, j] * u[k, j]
-                e[i] = s
-            for i in range(n):
-                s = 0.0
-                for j in range(m):
-                    s += L[p, i, j] * e[j]
-                y[i] += s
-                for j in range(n):
-                    S[i, j] += W[p, i, j]
+        if frozen and p != full:
+            frozen = False
+            have_prev = False
+            S[:, :] = Sfrz_pred
+        if p >= 0:
+            _measurement_part(W, L, p, D, u, z, k, e, y, S, not frozen)
         if k == 0:
+            if frozen:
+                S[:, :] = Sfrz
             break
         Phi = Phis[0] if Phis.shape[0] == 1 else Phis[k - 1]
-        # downdate to k-1: C = Q^{-1} + Γwᵀ S Γw, K_B = C^{-1} Γwᵀ S, w_B = C^{-1} Γwᵀ y
+        if frozen:
+            slot[k - 1] = -1
+            for a in range(q):
+                s = 0.0
+                for j in range(n):
+                    s += Kwc[a, j] * y[j]
+                wB[k - 1, a] = s
+            _y_downdate(Phi, Gu, Gw, KBc, Sfrz, y, u, k, yp, gy, v)
+            continue
+        if used >= KB.shape[0]:
+            return S, y, -1
+        sl = used
+        used += 1
+        slot[k - 1] = sl
         for i in range(n):
             for a in range(q):
                 s = 0.0
@@ -128,40 +198,39 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB):
             cholesky_inplace(C, q)
             for a in range(q):
                 for j in range(n):
-                    KB[k - 1, a, j] = SG[j, a]
+                    KB[sl, a, j] = SG[j, a]
                 wB[k - 1, a] = gy[a]
-            cholesky_solve_inplace(C, q, KB[k - 1])
+            cholesky_solve_inplace(C, q, KB[sl])
             cholesky_solve_inplace(C, q, wB[k - 1])
-        # y' = y - S Γu u_{k-1};  y_{k-1|k} = Φᵀ (y' - K_Bᵀ Γwᵀ y')
-        for i in range(n):
-            s = y[i]
-            for j in range(n):
-                t = 0.0
-                for c in range(nu):
-                    t += Gu[j, c] * u[k - 1, c]
-                s -= S[i, j] * t
-            yp[i] = s
-        for a in range(q):
-            s = 0.0
-            for j in range(n):
-                s += Gw[j, a] * yp[j]
-            gy[a] = s
-        for j in range(n):
-            s = yp[j]
+        converged = False
+        if can_freeze and p == full:
+            if have_prev:
+                diff = 0.0
+                big = 0.0
+                for i in range(n):
+                    for j in range(n):
+                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
+                        big = max(big, abs(S[i, j]))
+                converged = diff <= freeze_tol * big
+            Sprev[:, :] = S
+            have_prev = True
+        else:
+            have_prev = False
+        if converged:
+            Sfrz[:, :] = S
+            KBc[:, :] = KB[sl]
             for a in range(q):
-                s -= KB[k - 1, a, j] * gy[a]
-            v[j] = s
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += Phi[j, i] * v[j]
-            y[i] = s
-        # M = S - (S Γw) K_B ;  S_{k-1|k} = Φᵀ M Φ (symmetrized)
+                for j in range(n):
+                    Kwc[a, j] = Gw[j, a]
+            if q > 0:
+                cholesky_solve_inplace(C, q, Kwc)
+        _y_downdate(Phi, Gu, Gw, KB[sl], S, y, u, k, yp, gy, v)
+        # S_{k-1|k} = Φᵀ (S − SΓw K_B) Φ, symmetrized
         for i in range(n):
             for j in range(n):
                 s = S[i, j]
                 for a in range(q):
-                    s -= SG[i, a] * KB[k - 1, a, j]
+                    s -= SG[i, a] * KB[sl, a, j]
                 M[i, j] = s
         for i in range(n):
             for j in range(n):
@@ -176,70 +245,21 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB):
                     s += Phi[l, i] * T[l, j]
                 S[i, j] = s
                 S[j, i] = s
-    return S, y
+        if converged:
+            Sfrz_pred[:, :] = S
+            frozen = True
+    return S, y, used
 
 
 @njit(cache=True)
-def backward_information_steady(Phi, Gu, Kw, F, S, L, pat, D, u, z, wB):
-    """Steady-state backward information filter: S_{k|k} = S∞, F and K_w = C∞⁻¹Γwᵀ fixed.
-
-    y_{k|k} = y_{k|k+1} + L_p(z_k - D u_k);  w_B(k-1) = K_w y_{k|k};
-    y_{k-1|k} = F (y_{k|k} - S∞ Γu u_{k-1}).  O(n²) per sample; returns y_{0|0}.
-    """
-    N = z.shape[0]
-    n = Phi.shape[0]
-    q = Kw.shape[0]
-    m = z.shape[1]
-    nu = u.shape[1]
-    y = np.zeros(n)
-    yp = np.zeros(n)
-    e = np.zeros(m)
-    v = np.zeros(n)
-    for k in range(N - 1, -1, -1):
-        p = pat[k]
-        if p >= 0:
-            for i in range(m):
-                s = z[k, i]
-                for j in range(nu):
-                    s -= D[i, j] * u[k, j]
-                e[i] = s
-            for i in range(n):
-                s = 0.0
-                for j in range(m):
-                    s += L[p, i, j] * e[j]
-                y[i] += s
-        if k == 0:
-            break
-        for a in range(q):
-            s = 0.0
-            for j in range(n):
-                s += Kw[a, j] * y[j]
-            wB[k - 1, a] = s
-        for j in range(n):
-            s = 0.0
-            for c in range(nu):
-                s += Gu[j, c] * u[k - 1, c]
-            v[j] = s
-        for i in range(n):
-            s = y[i]
-            for j in range(n):
-                s -= S[i, j] * v[j]
-            yp[i] = s
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += F[i, j] * yp[j]
-            y[i] = s
-    return y
-
-
-@njit(cache=True)
-def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0, xs, ws, lam, r):
+def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, slot, KBc, wB, x0,
+                     xs, ws, lam, r):
     """Forward smoother and multipliers, MATH §2.
 
     ŵ_k = w_B(k) - K_B(k)(Φx̂_k + Γu u_k);  x̂_{k+1} = Φx̂_k + Γu u_k + Γw ŵ_k;
-    r_k = R̃_p ν̂_k;  λ_k = Φᵀλ_{k+1} - Hᵀ r_k (λ_N = 0).  ``KB`` with one slice is steady;
-    ``Phis``/``Hs`` with one slice are time invariant, else Φ(k), H(k).
+    r_k = R̃_p ν̂_k;  λ_k = Φᵀλ_{k+1} - Hᵀ r_k (λ_N = 0).  K_B(k) is KB[slot[k]], or the
+    frozen gain KBc where slot[k] = −1; ``Phis``/``Hs`` with one slice are time invariant,
+    else Φ(k), H(k).
     Returns ½Σŵᵀ Q⁻¹ŵ + ½Σν̂ᵀR⁻¹ν̂ (the x0 prior term is added by the caller).
     """
     N = z.shape[0]
@@ -247,7 +267,6 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0, xs, w
     q = Gw.shape[1]
     m = z.shape[1]
     nu = u.shape[1]
-    steady = KB.shape[0] == 1 and N > 2
     Phi = Phis[0]
     H = Hs[0]
     a = np.zeros(n)
@@ -278,7 +297,7 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0, xs, w
                 r[k, i] = 0.0
         if k == N - 1:
             break
-        kb = 0 if steady else k
+        K = KBc if slot[k] < 0 else KB[slot[k]]
         for i in range(n):
             s = 0.0
             for j in range(n):
@@ -289,7 +308,7 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, wB, x0, xs, w
         for b in range(q):
             s = wB[k, b]
             for j in range(n):
-                s -= KB[kb, b, j] * a[j]
+                s -= K[b, j] * a[j]
             ws[k, b] = s
         for b in range(q):
             s = 0.0

@@ -30,11 +30,17 @@ def four_digits_unchanged(j_old, j_new):
     return abs(j_new - j_old) < 0.5 * unit
 
 
-def converged_by(j_old, j_new, tol):
-    """``tol`` None: the paper's rule; else relative change of J below ``tol``."""
+def converged_by(j_old, j_new, tol, predicted=0.0):
+    """``tol`` None: the paper's rule; else relative change of J below ``tol``.
+
+    ``predicted`` (≥ 0) is the decrease the quasi-Newton model still expects, ½∇JᵀH∇J; it
+    must be below the same threshold, so that one poor step does not pass for convergence.
+    """
     if tol is None:
-        return four_digits_unchanged(j_old, j_new)
-    return abs(j_new - j_old) <= tol * max(abs(j_new), 1e-300)
+        return (four_digits_unchanged(j_old, j_new)
+                and four_digits_unchanged(j_new, j_new - predicted))
+    scale = tol * max(abs(j_new), 1e-300)
+    return abs(j_new - j_old) <= scale and predicted <= scale
 
 
 @dataclass
@@ -90,7 +96,7 @@ def wolfe_line_search(evaluate, theta, direction, f0, g0, alpha0=1.0, max_alpha=
         return pt[1] <= f0 + c1 * pt[0] * d0 and abs(pt[3]) <= -c2 * d0
 
     prev = (0.0, f0, g0, d0)
-    a = min(alpha0, max_alpha)
+    a = min(alpha0, 0.99 * max_alpha)
     while evals < max_evals:
         cur = phi(a)
         if not math.isfinite(cur[1]):
@@ -102,10 +108,10 @@ def wolfe_line_search(evaluate, theta, direction, f0, g0, alpha0=1.0, max_alpha=
             return done(True)
         if cur[3] >= 0:
             return done(_zoom(phi, cur, prev, f0, d0, c1, wolfe, evals, max_evals))
-        if a >= max_alpha:
+        if a >= 0.99 * max_alpha:
             return done(True)
         prev = cur
-        a = min(2.0 * a, max_alpha)
+        a = min(4.0 * a, 0.99 * max_alpha)
     return done(False)
 
 
@@ -144,9 +150,20 @@ class QuasiNewtonRun:
     message: str
 
 
-def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None):
+def first_step_length(theta, g):
+    """Trial α of the first (steepest-descent) step: no parameter moves by more than a tenth
+    of the largest |θ_i| (or 0.1); the line search expands from there."""
+    scale = 0.1 * max(1.0, float(np.max(np.abs(theta), initial=0.0)))
+    return min(1.0, scale / max(float(np.max(np.abs(g))), 1e-300))
+
+
+def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None,
+                 scale_h0=True):
     """Paper eq. 10 with the rank-two update (B4): θ ← θ − α H ∇J, H_0 = I.
 
+    The first iteration is steepest descent, as in the paper. With ``scale_h0`` the identity
+    is rescaled by pᵀq/qᵀq before the first update (Nocedal & Wright eq. 6.20), which
+    removes the units of θ and J from H; without it H_0 = I exactly (the paper's choice).
     ``evaluate(θ)`` → (J, ∇J) (J = inf where the model cannot be evaluated);
     ``max_step(θ, d)`` bounds α (parameter bounds); ``iteration`` builds a trace entry.
     Stops by :func:`converged_by` on J.
@@ -172,10 +189,12 @@ def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None)
             converged, message = True, "gradient is zero"
             break
         limit = max_step(theta, d) if max_step else math.inf
-        ls = wolfe_line_search(evaluate, theta, d, f, g, max_alpha=limit)
+        alpha0 = first_step_length(theta, g) if it == 0 else 1.0
+        ls = wolfe_line_search(evaluate, theta, d, f, g, alpha0=alpha0, max_alpha=limit)
         if ls.alpha == 0.0 and not np.array_equal(Hk, np.eye(theta.size)):
             Hk = np.eye(theta.size)  # a stale H: restart once in the steepest-descent direction
             ls = wolfe_line_search(evaluate, theta, -g, f, g,
+                                   alpha0=first_step_length(theta, g),
                                    max_alpha=max_step(theta, -g) if max_step else math.inf)
             d = -g
         if ls.alpha == 0.0:
@@ -186,9 +205,13 @@ def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None)
         step = ls.alpha * d
         theta_new = theta + step
         g_new = ls.g
+        if it == 1 and scale_h0:
+            y = g_new - g
+            if step @ y > 0:
+                Hk = (step @ y) / (y @ y) * np.eye(theta.size)
         Hk, _ = bfgs_inverse_update(Hk, step, g_new - g)
         trace.append(iteration(it, ls.f, theta_new.copy(), g_new.copy()))
-        done = converged_by(f, ls.f, tol)
+        done = converged_by(f, ls.f, tol, predicted=0.5 * float(g_new @ Hk @ g_new))
         theta, f, g = theta_new, ls.f, g_new
         if done:
             converged = True

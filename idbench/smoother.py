@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_discrete_are
+from scipy.linalg import cho_factor, cho_solve
 
 from . import kernels
 
@@ -61,63 +61,66 @@ def _spd_inverse(A):
     return cho_solve(cho_factor(A), np.eye(A.shape[0]))
 
 
-def steady_gains(system, W):
-    """S∞ = S_{k|k} from the control-form DARE  X = W + ΦᵀXΦ − ΦᵀXΓw(Q⁻¹+ΓwᵀXΓw)⁻¹ΓwᵀXΦ.
-
-    Returns (S∞, K_w = C∞⁻¹Γwᵀ, K_B = K_w S∞, F = Φᵀ(I − Γw K_B)ᵀ).
-    """
-    Phi, Gw = system.Phi, system.Gamma_w
-    if Gw.shape[1] == 0:
-        raise ValueError("the steady-state smoother needs process noise")
-    Qinv = _spd_inverse(system.Q)
-    S = solve_discrete_are(Phi, Gw, W, Qinv)
-    S = 0.5 * (S + S.T)
-    C = Qinv + Gw.T @ S @ Gw
-    Kw = cho_solve(cho_factor(C), Gw.T)
-    KB = Kw @ S
-    F = Phi.T @ (np.eye(Phi.shape[0]) - Gw @ KB).T
-    return S, Kw, KB, F
-
-
 def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
     """Backward information filter + forward smoother of MATH §2 on one maneuver.
 
     ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
-    uses the limit S∞ of the backward Riccati recursion everywhere (an approximation near
-    the record's ends).
+    freezes the gains where the backward Riccati recursion has converged (see
+    :func:`backward_pass`): the same result to ~1e-13, at O(n²) per sample on long records.
     """
     pat, masks = patterns(maneuver.mask)
     W, L, Rt = pattern_matrices(system.H, system.R, masks)
+    full = np.flatnonzero(masks.all(axis=1))
     return smooth_arrays(system.Phi[None], system.Gamma_u, system.Gamma_w, system.H[None],
                          system.D, system.Q, W, L, Rt, pat, maneuver.u, maneuver.z,
-                         x0bar, P0inv, steady=steady, system=system, x0_known=x0_known)
+                         x0bar, P0inv, steady=steady, x0_known=x0_known,
+                         full=int(full[0]) if full.size else -2)
 
 
 @dataclass(frozen=True)
 class BackwardPass:
     """What the backward information filter leaves for the forward pass (MATH §2):
-    S_{0|0}, y_{0|0}, the gains K_B(k) (one slice when steady) and w_B(k)."""
+    S_{0|0}, y_{0|0}, the gains K_B(k) = KB[slot[k]] (KBc where slot[k] = −1), w_B(k)."""
     S0: np.ndarray
     y0: np.ndarray
     KB: np.ndarray
+    slot: np.ndarray
+    KBc: np.ndarray
     wB: np.ndarray
     Qinv: np.ndarray
 
+    @property
+    def exact_steps(self):
+        return int(np.count_nonzero(self.slot >= 0))
 
-def backward_pass(Phis, Gu, Gw, Q, W, L, pat, D, u, z, steady=False, system=None):
-    """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n)."""
+
+FREEZE_TOL = 1e-13      # relative change of S_{k|k} below which the gains are frozen
+STEADY_ROOM = 4096      # room for exact steps kept by the steady-state smoother at first
+
+
+def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False):
+    """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n).
+
+    ``steady``: freeze the gains once the backward Riccati recursion has converged (to
+    FREEZE_TOL) on fully measured samples — exact to that tolerance, O(n²) per frozen
+    sample, O(N(n+q)) memory; otherwise every step is exact and stored, O(N q n).
+    """
     N = z.shape[0]
     n, q = Phis.shape[1], Gw.shape[1]
     Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
-    wB = np.zeros((max(N - 1, 0), q))
-    if steady:
-        W_full = system.H.T @ cho_solve(cho_factor(system.R), system.H)
-        S, Kw, KB1, F = steady_gains(system, W_full)
-        y0 = kernels.backward_information_steady(Phis[0], Gu, Kw, F, S, L, pat, D, u, z, wB)
-        return BackwardPass(S, y0, KB1[None], wB, Qinv)
-    KB = np.zeros((max(N - 1, 0), q, n))
-    S0, y0 = kernels.backward_information(Phis, Gu, Gw, Qinv, W, L, pat, D, u, z, KB, wB)
-    return BackwardPass(S0, y0, KB, wB, Qinv)
+    steps = max(N - 1, 0)
+    wB = np.zeros((steps, q))
+    slot = np.full(steps, -1, dtype=np.int64)
+    KBc, Kwc = np.zeros((q, n)), np.zeros((q, n))
+    room = min(steps, STEADY_ROOM) if steady else steps
+    while True:
+        KB = np.zeros((room, q, n))
+        S0, y0, used = kernels.backward_information(
+            Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc, wB,
+            FREEZE_TOL if steady else 0.0)
+        if used >= 0:
+            return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv)
+        room = steps  # slow convergence or many gaps: keep every exact step
 
 
 def initial_state(bp, x0bar, P0inv, x0_known=False):
@@ -140,8 +143,8 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
     ws = np.empty((max(N - 1, 0), q))
     lam = np.empty((N, n))
     r = np.empty((N, m))
-    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, bp.Qinv, Rt, pat, u, z, bp.KB, bp.wB,
-                                    x0, xs, ws, lam, r)
+    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, bp.Qinv, Rt, pat, u, z, bp.KB,
+                                    bp.slot, bp.KBc, bp.wB, x0, xs, ws, lam, r)
     if P0inv is not None:
         d = xs[0] - x0bar
         cost += 0.5 * d @ P0inv @ d
@@ -149,9 +152,10 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
 
 
 def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
-                  system=None, x0_known=False):
-    """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother)."""
-    bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, D, u, z, steady=steady, system=system)
+                  x0_known=False, full=-2):
+    """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother).
+    ``full`` is the index of the all-outputs pattern (−2: none; nothing freezes)."""
+    bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=steady)
     x0 = initial_state(bp, x0bar, P0inv, x0_known)
     return forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
                         x0bar=x0bar, P0inv=None if x0_known else P0inv)

@@ -65,16 +65,29 @@ def test_cost_equals_kalman_innovation_form():
     assert sm.cost == pytest.approx(total, rel=1e-9)
 
 
-def test_steady_state_agrees_with_time_varying_away_from_the_ends():
-    rng, s, u, _ = case(4, N=400, missing=False)
-    z = rng.normal(size=(400, 2))
+@pytest.mark.parametrize("gaps", [False, True])
+def test_steady_state_agrees_with_time_varying(gaps):
+    """The steady-state smoother freezes the gains once the backward Riccati recursion has
+    converged; it must agree with the exact one everywhere (ends included), also when gaps
+    in the data send it back to the exact recursion, while storing few exact steps."""
+    from idbench.smoother import backward_pass, pattern_matrices, patterns
+    rng, s, u, _ = case(4, N=2000, missing=False)
+    z = rng.normal(size=(2000, 2))
+    if gaps:
+        z[700:705, 0] = np.nan
+        z[1200, :] = np.nan
     man = make_maneuver(u, z)
     exact = smooth(s, man, np.zeros(3), np.eye(3))
     steady = smooth(s, man, np.zeros(3), np.eye(3), steady=True)
-    mid = slice(100, 300)
-    np.testing.assert_allclose(steady.x[mid], exact.x[mid], atol=1e-8 * np.abs(exact.x).max())
-    np.testing.assert_allclose(steady.w[mid], exact.w[mid], atol=1e-8 * np.abs(exact.w).max())
+    assert steady.cost == pytest.approx(exact.cost, rel=1e-10)
+    np.testing.assert_allclose(steady.x, exact.x, atol=1e-9 * np.abs(exact.x).max())
+    np.testing.assert_allclose(steady.w, exact.w, atol=1e-9 * np.abs(exact.w).max())
     Ge, Gs = gradient_matrices(exact, u), gradient_matrices(steady, u)
-    # the record ends contribute the difference; it stays a small fraction of the gradient
     for key in Ge:
-        assert np.linalg.norm(Gs[key] - Ge[key]) < 0.05 * np.linalg.norm(Ge[key])
+        np.testing.assert_allclose(Gs[key], Ge[key], atol=1e-8 * np.abs(Ge[key]).max())
+    pat, masks = patterns(man.mask)
+    W, L, _ = pattern_matrices(s.H, s.R, masks)
+    full = int(np.flatnonzero(masks.all(axis=1))[0])
+    bp = backward_pass(s.Phi[None], s.Gamma_u, s.Gamma_w, s.Q, W, L, pat, full, s.D, u, man.z,
+                       steady=True)
+    assert bp.exact_steps < 400  # the recursion converges in tens of steps; gaps add some
