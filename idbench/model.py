@@ -24,7 +24,8 @@ from .expr import Expr, ExprError
 DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 CONTINUOUS = ("A", "B", "B_w", "H", "D")
 TOP_KEYS = {"name", "description", "time", "dt", "states", "inputs", "outputs", "noises",
-            "matrices", "noise", "initial_state", "parameters", "simulation", "variants"}
+            "matrices", "noise", "initial_state", "parameters", "simulation", "variants",
+            "bench"}
 PARAM_KEYS = {"initial", "prior_mean", "prior_std", "lower", "upper", "true"}
 
 
@@ -57,16 +58,40 @@ class _Matrix:
     constant: np.ndarray
     entries: tuple  # ((row, col, Expr), ...)
 
-    def evaluate(self, values, index, p):
-        """Value and Jacobian ∂X/∂θ, shape (p, rows, cols), exact."""
+    def evaluate(self, values):
+        """Value and the nonzero derivatives [(row, col, name, ∂X_rc/∂name)], exact."""
         value = self.constant.copy()
-        jac = np.zeros((p,) + value.shape)
+        derivs = []
         for r, c, ex in self.entries:
             v, g = ex.evaluate(values)
             value[r, c] = v
-            for name, d in g.items():
-                jac[index[name], r, c] += d
-        return value, jac
+            derivs.extend((r, c, name, d) for name, d in g.items())
+        return value, derivs
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The model at one θ: the expression matrices, their sparse derivatives, the discrete
+    system. ``pos``/``par``/``dval`` list ∂X_rc/∂θ_i for the flattened expression matrices
+    in ``keys`` order (one entry per nonzero), so a pull-back is one ``bincount``."""
+    theta: np.ndarray
+    values: dict
+    keys: tuple
+    pos: np.ndarray
+    par: np.ndarray
+    dval: np.ndarray
+    system: "System"
+    Mc: np.ndarray | None
+
+    def jacobian(self, key, p):
+        """Dense ∂X/∂θ, shape (p, rows, cols), of one expression matrix."""
+        shape = self.values[key].shape
+        out = np.zeros((p,) + shape)
+        start = sum(self.values[k].size for k in self.keys[:self.keys.index(key)])
+        sel = (self.pos >= start) & (self.pos < start + int(np.prod(shape)))
+        flat = out.reshape(p, -1)
+        np.add.at(flat, (self.par[sel], self.pos[sel] - start), self.dval[sel])
+        return out
 
 
 @dataclass(frozen=True)
@@ -85,7 +110,8 @@ class Model:
     P0: np.ndarray | None            # None: diffuse (P0^{-1} = 0); all zeros: x0 known
     parameters: tuple
     source: str = "<model>"
-    extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants
+    extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants, bench
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     # -- sizes and θ ---------------------------------------------------------------
     @property
@@ -121,16 +147,44 @@ class Model:
         return mean, weight
 
     # -- matrices ------------------------------------------------------------------
-    def _evaluate(self, theta):
+    def evaluate(self, theta):
+        """:class:`Evaluation` at θ (the last one is cached: methods ask for the system and
+        then for the pull-back at the same θ)."""
+        theta = np.asarray(theta, dtype=float)
+        cache = self._cache.setdefault("last", [None])
+        last = cache[0]
+        if last is not None and np.array_equal(last.theta, theta):
+            return last
         values = dict(zip(self.names, (float(t) for t in theta)))
         index = {name: i for i, name in enumerate(self.names)}
-        out = {}
+        mats, pos, par, dval, offset = {}, [], [], [], 0
         for key, mat in self.matrices.items():
             try:
-                out[key] = mat.evaluate(values, index, self.p)
+                value, derivs = mat.evaluate(values)
             except ExprError as exc:
-                raise InputError(self.source, f"matrices.{key}", f"{exc} at θ = {values}") from None
-        return out
+                raise InputError(self.source, f"matrices.{key}",
+                                 f"{exc} at θ = {values}") from None
+            cols = value.shape[1]
+            for r, c, name, d in derivs:
+                pos.append(offset + r * cols + c)
+                par.append(index[name])
+                dval.append(d)
+            mats[key] = value
+            offset += value.size
+        Mc = None
+        if self.time == "continuous":
+            n, nu = self.n, len(self.inputs)
+            Mc = self._augmented(mats)
+            E = expm(Mc)
+            disc = {"Phi": E[:n, :n], "Gamma_u": E[:n, n:n + nu], "Gamma_w": E[:n, n + nu:],
+                    "H": mats["H"], "D": mats["D"]}
+        else:
+            disc = mats
+        system = System(*(np.ascontiguousarray(disc[k]) for k in DISCRETE), self.Q, self.R)
+        ev = Evaluation(theta.copy(), mats, tuple(mats), np.array(pos, dtype=np.int64),
+                        np.array(par, dtype=np.int64), np.array(dval), system, Mc)
+        cache[0] = ev
+        return ev
 
     def _augmented(self, mats):
         n, nu, nq = self.n, len(self.inputs), len(self.noises)
@@ -142,33 +196,27 @@ class Model:
         return Mc * self.dt
 
     def system(self, theta, jacobians=False):
-        """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE.
+        """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE,
+        dense (p, rows, cols).
 
         Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (MATH §1); ∂/∂θ_i through
         ``expm_frechet(Mc, ∂Mc/∂θ_i)`` (p calls; only the ML and augmented methods need them).
         """
-        ev = self._evaluate(theta)
-        vals = {k: v for k, (v, _) in ev.items()}
-        jacs = {k: j for k, (_, j) in ev.items()}
+        ev = self.evaluate(theta)
+        if not jacobians:
+            return ev.system
+        jacs = {k: ev.jacobian(k, self.p) for k in ev.keys}
         if self.time == "continuous":
             n, nu = self.n, len(self.inputs)
-            Mc = self._augmented(vals)
-            E = expm(Mc)
-            vals = {"Phi": E[:n, :n], "Gamma_u": E[:n, n:n + nu], "Gamma_w": E[:n, n + nu:],
-                    "H": vals["H"], "D": vals["D"]}
-            if jacobians:
-                dE = np.zeros((self.p,) + E.shape)
-                for i in range(self.p):
-                    dM = self._augmented({"A": jacs["A"][i], "B": jacs["B"][i],
-                                          "B_w": jacs["B_w"][i]})
-                    if np.any(dM):
-                        dE[i] = expm_frechet(Mc, dM, compute_expm=False)
-                jacs = {"Phi": dE[:, :n, :n], "Gamma_u": dE[:, :n, n:n + nu],
-                        "Gamma_w": dE[:, :n, n + nu:], "H": jacs["H"], "D": jacs["D"]}
-        sys_ = System(*(np.ascontiguousarray(vals[k]) for k in DISCRETE), self.Q, self.R)
-        if jacobians:
-            return sys_, {k: jacs[k] for k in DISCRETE}
-        return sys_
+            dE = np.zeros((self.p,) + ev.Mc.shape)
+            for i in range(self.p):
+                dM = self._augmented({"A": jacs["A"][i], "B": jacs["B"][i],
+                                      "B_w": jacs["B_w"][i]})
+                if np.any(dM):
+                    dE[i] = expm_frechet(ev.Mc, dM, compute_expm=False)
+            jacs = {"Phi": dE[:, :n, :n], "Gamma_u": dE[:, :n, n:n + nu],
+                    "Gamma_w": dE[:, :n, n + nu:], "H": jacs["H"], "D": jacs["D"]}
+        return ev.system, {k: jacs[k] for k in DISCRETE}
 
     def pull_back(self, theta, G):
         """∂J/∂θ_i = Σ_X ⟨G_X, ∂X/∂θ_i⟩_F for the discrete gradient matrices G (MATH §2).
@@ -176,22 +224,18 @@ class Model:
         Continuous time: G_Mc = expm_frechet(Mcᵀ, G_E) (adjoint of the Fréchet derivative),
         then G_A = dt·G_Mc[:n, :n], G_B, G_Bw the next blocks — one call for all parameters.
         """
-        ev = self._evaluate(theta)
+        ev = self.evaluate(theta)
         if self.time == "continuous":
             n, nu = self.n, len(self.inputs)
-            Mc = self._augmented({k: ev[k][0] for k in ("A", "B", "B_w")})
-            GE = np.zeros_like(Mc)
+            GE = np.zeros_like(ev.Mc)
             GE[:n, :n] = G["Phi"]
             GE[:n, n:n + nu] = G["Gamma_u"]
             GE[:n, n + nu:] = G["Gamma_w"]
-            L = expm_frechet(Mc.T, GE, compute_expm=False) * self.dt
+            L = expm_frechet(ev.Mc.T, GE, compute_expm=False) * self.dt
             G = {"A": L[:n, :n], "B": L[:n, n:n + nu], "B_w": L[:n, n + nu:],
                  "H": G["H"], "D": G["D"]}
-        grad = np.zeros(self.p)
-        for key, (_, jac) in ev.items():
-            if jac.size:
-                grad += np.tensordot(jac, G[key], axes=([1, 2], [0, 1]))
-        return grad
+        flat = np.concatenate([np.asarray(G[k]).ravel() for k in ev.keys])
+        return np.bincount(ev.par, weights=ev.dval * flat[ev.pos], minlength=self.p)
 
 
 # -- loading ---------------------------------------------------------------------------

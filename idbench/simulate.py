@@ -194,6 +194,33 @@ def model_document(scenario, variant=None):
     doc = copy.deepcopy(scenario.doc)
     if variant:
         _merge(doc, doc.get("variants", {}).get(variant, {}))
-    doc.pop("simulation", None)
-    doc.pop("variants", None)
+    for key in ("simulation", "variants", "bench"):
+        doc.pop(key, None)
+    return doc
+
+
+def fix_parameters(doc, keep):
+    """A copy of a model document in which only the parameters ``keep`` stay free; every
+    other parameter is replaced by its start value in the matrix entries (exactly)."""
+    import re
+
+    from .expr import Expr
+    doc = copy.deepcopy(doc)
+    pars = doc["parameters"]
+    fixed = {k: float(v["initial"]) for k, v in pars.items() if k not in keep}
+
+    def number(match):
+        name = match.group(0)
+        return f"({fixed[name]!r})" if name in fixed else name
+
+    for mat in doc.get("matrices", {}).values():
+        for row in mat:
+            for j, entry in enumerate(row):
+                if isinstance(entry, str):
+                    ex = Expr(entry)
+                    if not ex.names & set(keep):
+                        row[j] = ex.evaluate(fixed)[0]
+                    else:
+                        row[j] = re.sub(r"(?<![0-9.])[A-Za-z_][A-Za-z_0-9]*", number, entry)
+    doc["parameters"] = {k: v for k, v in pars.items() if k in keep}
     return doc

@@ -45,20 +45,40 @@ def _patterns(key):
 
 def pattern_matrices(H, R, masks):
     """W_p = H_sᵀR_s⁻¹H_s, L_p = HᵀR̃_p, R̃_p (R_s⁻¹ embedded), for each mask (Cholesky)."""
-    P, m = masks.shape
-    n = H.shape[1]
+    Rt = pattern_weights(R.tobytes(), R.shape[0], masks.tobytes(), masks.shape[0])
+    if Rt.shape[0] == 1:
+        L = (H.T @ Rt[0])[None]
+        return L @ H, L, Rt
+    L = np.einsum("ji,pjk->pik", H, Rt)
+    return np.einsum("pik,kj->pij", L, H), L, Rt
+
+
+@lru_cache(maxsize=256)
+def pattern_weights(R_bytes, m, mask_bytes, P):
+    """R̃_p = R_s⁻¹ embedded in m×m for each measurement pattern (θ-independent: cached)."""
+    R = np.frombuffer(R_bytes).reshape(m, m)
+    masks = np.frombuffer(mask_bytes, dtype=bool).reshape(P, m)
     Rt = np.zeros((P, m, m))
     for p, sel in enumerate(masks):
         idx = np.flatnonzero(sel)
         if idx.size:
             Rt[p][np.ix_(idx, idx)] = cho_solve(cho_factor(R[np.ix_(idx, idx)]), np.eye(idx.size))
-    L = np.einsum("ji,pjk->pik", H, Rt) if P else np.zeros((0, n, m))
-    W = np.einsum("pik,kj->pij", L, H)
-    return np.ascontiguousarray(W), np.ascontiguousarray(L), Rt
+    Rt.setflags(write=False)
+    return Rt
 
 
 def _spd_inverse(A):
-    return cho_solve(cho_factor(A), np.eye(A.shape[0]))
+    """A⁻¹ of a symmetric positive definite matrix by Cholesky (cached: Q is θ-independent)."""
+    return _spd_inverse_cached(A.tobytes(), A.shape[0])
+
+
+@lru_cache(maxsize=64)
+def _spd_inverse_cached(raw, n):
+    A = np.frombuffer(raw).reshape(n, n)
+    out = cho_solve(cho_factor(A), np.eye(n))
+    out = 0.5 * (out + out.T)
+    out.setflags(write=False)
+    return out
 
 
 def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):

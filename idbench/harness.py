@@ -1,0 +1,294 @@
+"""The benchmark harness: scenarios × variants × methods × seeds, timed side by side.
+
+Data flow is one way: scenario → data → method → FitResult → CSV rows (CONTRACT §4) →
+report. Every method gets identical data for a (scenario, variant, seed). Methods never
+time themselves: this module measures process CPU time with BLAS pinned to one thread,
+numba compiled beforehand (a warm-up call), repeats interleaved across methods, medians.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data import atomic_write
+from .errors import InputError
+from .method import get_method, registry
+from .problem import Problem
+from .simulate import find_scenario
+
+REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+DEFAULT_SCENARIOS = ("scalar-doublet",)
+PAPER_METHODS = ("smoothing-id", "filter-error-ml", "augmented-smoother")
+
+RUN_COLUMNS = ["scenario", "variant", "method", "seed", "converged", "iterations", "cost",
+               "cpu_total_s", "cpu_gradient_s", "gradient_passes"]
+ESTIMATE_COLUMNS = ["scenario", "variant", "method", "seed", "parameter", "estimate", "crb",
+                    "truth"]
+RATIO_COLUMNS = ["scenario", "variant", "measure", "method", "baseline", "ratio",
+                 "paper_ratio"]
+TRACE_COLUMNS = ["scenario", "variant", "method", "seed", "iteration", "cost",
+                 "cost_normalized"]
+TIMING_COLUMNS = ["scenario", "variant", "method", "measure", "median_s", "q25_s", "q75_s",
+                  "repeats"]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One identification: which scenario, variant, method and noise realization."""
+    scenario: str
+    variant: str
+    method: str
+    seed: int
+
+
+def bench_settings(scenario):
+    """The scenario's [bench] table: methods, per-method options, repeats, Fig. 1 grid."""
+    return scenario.doc.get("bench", {})
+
+
+def method_options(scenario, method):
+    opts = bench_settings(scenario).get("options", {}).get(method.name, {})
+    return method.parse_options({k: str(v).lower() if isinstance(v, bool) else str(v)
+                                 for k, v in opts.items()})
+
+
+def run_cell(cell):
+    """Fit one cell (untimed except for its own process CPU); returns CSV rows."""
+    scenario = find_scenario(cell.scenario)
+    method = get_method(cell.method)
+    model = scenario.model(cell.variant)
+    problem = Problem(model, scenario.simulate(cell.seed))
+    options = method_options(scenario, method)
+    start = time.process_time()
+    with np.errstate(all="ignore"):
+        result = method.fit(problem, options)
+    cpu = time.process_time() - start
+    return rows_for(cell, scenario, model, result, cpu)
+
+
+def rows_for(cell, scenario, model, result, cpu_total, cpu_gradient=math.nan):
+    key = [cell.scenario, cell.variant, cell.method, cell.seed]
+    truth = scenario.truth.theta_true
+    run = key + [bool(result.converged), result.iterations, result.cost, cpu_total,
+                 cpu_gradient, result.gradient_passes]
+    est = [key + [n, e, c, t] for n, e, c, t in
+           zip(model.names, result.estimates, result.crb,
+               truth if truth is not None else [math.nan] * model.p)]
+    c0 = result.trace[0].cost if result.trace else math.nan
+    trace = [dict(zip(TRACE_COLUMNS, key + [it.iteration, it.cost,
+                                            it.cost / c0 if c0 else math.nan]))
+             | {f"theta_{n}": v for n, v in zip(model.names, it.theta)}
+             | {f"grad_{n}": v for n, v in zip(model.names, it.gradient)}
+             for it in result.trace]
+    return {"runs": [run], "estimates": est, "trace": trace}
+
+
+def _cpu(func, args, batch=1):
+    """Process CPU seconds of one ``func(*args)``, averaged over a batch of calls."""
+    t0 = time.process_time()
+    for _ in range(batch):
+        func(*args)
+    return (time.process_time() - t0) / batch
+
+
+def time_methods(scenario, variant, seed, methods, repeats, batch=None):
+    """Median CPU seconds of one gradient (cost + gradient at the start values) and of the
+    whole identification, per method; repeats interleaved across methods (the order
+    rotates each repeat), after a warm-up that compiles every kernel."""
+    from threadpoolctl import threadpool_limits
+    model = scenario.model(variant)
+    dataset = scenario.simulate(seed)
+    theta0 = model.theta0
+    insts = {m: get_method(m) for m in methods}
+    opts = {m: method_options(scenario, insts[m]) for m in methods}
+    samples = {(m, k): [] for m in methods for k in ("gradient", "total")}
+    results = {}
+    with threadpool_limits(limits=1), np.errstate(all="ignore"):
+        for m in methods:  # warm-up: numba compilation and caches
+            insts[m].evaluate(Problem(model, dataset), theta0, opts[m])
+            results[m] = insts[m].fit(Problem(model, dataset), opts[m])
+        batches = {}
+        for m in methods:
+            one = _cpu(insts[m].evaluate, (Problem(model, dataset), theta0, opts[m]))
+            batches[m] = batch or max(1, min(200, int(2e-3 / max(one, 1e-7))))
+        for r in range(repeats):
+            order = methods[r % len(methods):] + methods[:r % len(methods)]
+            for m in order:
+                samples[(m, "gradient")].append(_cpu(
+                    insts[m].evaluate, (Problem(model, dataset), theta0, opts[m]), batches[m]))
+                samples[(m, "total")].append(_cpu(insts[m].fit, (Problem(model, dataset),
+                                                                 opts[m])))
+    stats = {}
+    for (m, measure), xs in samples.items():
+        q = statistics.quantiles(xs, n=4) if len(xs) > 1 else [xs[0]] * 3
+        stats[(m, measure)] = (statistics.median(xs), q[0], q[2], len(xs))
+    return stats, results, model
+
+
+def paper_claims():
+    """(measure, method, baseline) → the paper's CPU ratio (reference/paper_claims.csv)."""
+    out = {}
+    names = {"filter-error-ml": "filter-error-ml", "augmented-smoother": "augmented-smoother"}
+    with open(REFERENCE / "paper_claims.csv") as fh:
+        for row in csv.DictReader(fh):
+            claim = row["claim"]
+            for measure in ("gradient", "total"):
+                prefix = f"{measure}_cpu_ratio smoothing-id/"
+                if claim.startswith(prefix) and "scalar" in claim:
+                    base = claim[len(prefix):].split(" ")[0]
+                    out[(measure, "smoothing-id", names.get(base, base))] = float(row["value"])
+    return out
+
+
+def paper_table1():
+    with open(REFERENCE / "paper_table1.csv") as fh:
+        return {(r["variant"], r["parameter"], r["method"]): (float(r["estimate"]),
+                                                              float(r["crb"]))
+                for r in csv.DictReader(fh)}
+
+
+def _cell(v):
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (float, np.floating)):
+        return "" if math.isnan(v) else repr(float(v))
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def write_csv(path, columns, rows):
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(v) for v in row])
+    atomic_write(path, buf.getvalue())
+
+
+def available(methods):
+    reg = registry()
+    return [m for m in methods if m in reg and reg[m].cls is not None]
+
+
+def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
+    """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds."""
+    scenario = find_scenario(name)
+    settings = bench_settings(scenario)
+    methods = available(methods or settings.get("methods", PAPER_METHODS))
+    base = int(scenario.doc.get("simulation", {}).get("seed", 0))
+    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": []}
+    claims = paper_claims() if name == "scalar-doublet" else {}
+    for variant in scenario.variants:
+        stats, results, model = time_methods(scenario, variant, base, methods, repeats)
+        for m in methods:
+            cell = Cell(scenario.name, variant, m, base)
+            out = rows_for(cell, scenario, model, results[m], stats[(m, "total")][0],
+                           stats[(m, "gradient")][0])
+            for k, v in out.items():
+                rows[k] += v
+            for measure in ("gradient", "total"):
+                med, q25, q75, n = stats[(m, measure)]
+                rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
+        for measure in ("gradient", "total"):
+            for base_m in methods:
+                if base_m == "smoothing-id" or "smoothing-id" not in methods:
+                    continue
+                ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
+                rows["ratios"].append([scenario.name, variant, measure, "smoothing-id",
+                                       base_m, ratio,
+                                       claims.get((measure, "smoothing-id", base_m), math.nan)])
+    cells = [Cell(scenario.name, v, m, base + i) for i in range(1, seeds) for v in
+             scenario.variants for m in methods]
+    for out in run_cells(cells, jobs, progress):
+        for k, v in out.items():
+            rows[k] += v
+    return rows
+
+
+def run_cells(cells, jobs, progress=True):
+    """Fit cells serially or with joblib; the same rows whatever ``jobs`` is."""
+    if not cells:
+        return []
+    from tqdm import tqdm
+    bar = dict(total=len(cells), disable=not progress or len(cells) < 20, desc="fits",
+               mininterval=2.0)
+    if jobs == 1:
+        return [run_cell(c) for c in tqdm(cells, **bar)]
+    from joblib import Parallel, delayed
+    return list(tqdm(Parallel(n_jobs=jobs, return_as="generator", batch_size=8)(
+        delayed(run_cell)(c) for c in cells), **bar))
+
+
+def table1_rows(rows):
+    """Table 1 (paper §III): estimates and CRBs of the first seed, the paper's beside."""
+    paper = paper_table1()
+    first = {}
+    for r in rows["estimates"]:
+        scen, variant, method, seed, par, est, crb, _ = r
+        if scen != "scalar-doublet":
+            continue
+        first.setdefault((variant, method), seed)
+        if seed == first[(variant, method)]:
+            pe, pc = paper.get((variant, par, method), (math.nan, math.nan))
+            yield [variant, par, method, est, crb, pe, pc]
+
+
+def write_results(out, rows):
+    """CONTRACT §4 files, each written atomically."""
+    out = Path(out)
+    write_csv(out / "runs.csv", RUN_COLUMNS, rows["runs"])
+    write_csv(out / "estimates.csv", ESTIMATE_COLUMNS, rows["estimates"])
+    write_csv(out / "ratios.csv", RATIO_COLUMNS, rows["ratios"])
+    write_csv(out / "timing.csv", TIMING_COLUMNS, rows["timing"])
+    write_csv(out / "table1.csv", ["variant", "parameter", "method", "estimate", "crb",
+                                   "paper_estimate", "paper_crb"], list(table1_rows(rows)))
+    write_trace(out / "trace.csv", rows["trace"])
+
+
+def write_trace(path, trace_rows):
+    """trace.csv: one row per iteration; ``theta_<name>``, ``grad_<name>`` per parameter.
+    Scenarios with different parameters share the file: the columns are the union, in
+    order of appearance (θ columns first), blank where a scenario lacks the parameter."""
+    extra = list(dict.fromkeys(k for r in trace_rows for k in r if k not in TRACE_COLUMNS))
+    extra = [k for k in extra if k.startswith("theta_")] + [k for k in extra
+                                                            if k.startswith("grad_")]
+    cols = TRACE_COLUMNS + extra
+    write_csv(path, cols, ([r.get(c, math.nan) for c in cols] for r in trace_rows))
+
+
+def run_bench(args):
+    """``idbench bench``: the scenarios given (default: the paper's) into ``args.output``."""
+    if args.seeds < 1:
+        raise InputError("option", "--seeds", "must be ≥ 1")
+    if args.jobs < 1:
+        raise InputError("option", "--jobs", "must be ≥ 1")
+    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    for m in methods or []:
+        get_method(m)
+    names = args.scenarios or list(DEFAULT_SCENARIOS)
+    special = {"perf", "scaling"}
+    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": []}
+    for name in names:
+        if name in special:
+            continue
+        find_scenario(name)
+    for name in names:
+        if name in special:
+            continue
+        part = run_scenario(name, methods, args.seeds, args.jobs,
+                            repeats=5 if args.quick else 30)
+        for k, v in part.items():
+            rows[k] += v
+    out = Path(args.output)
+    if any(rows.values()):
+        write_results(out, rows)
+    print(f"wrote {out}")
+    return 0

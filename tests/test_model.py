@@ -1,0 +1,68 @@
+"""Model evaluation: exact Jacobians (∂X/∂θ) of the discrete matrices, parameter fixing,
+and the BO-105 reconstruction against the paper's Table 4 (reference/bo105_modes.csv)."""
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from idbench.model import DISCRETE, model_from_dict
+from idbench.simulate import find_scenario, fix_parameters
+from test_gradient import THETA, doc
+
+REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+
+
+@pytest.mark.parametrize("time", ["discrete", "continuous"])
+def test_jacobians_match_central_differences(time):
+    model = model_from_dict(doc(time))
+    _, jac = model.system(THETA, jacobians=True)
+    for key in DISCRETE:
+        for i in range(THETA.size):
+            e = np.zeros_like(THETA)
+            e[i] = 1e-6
+            fd = (getattr(model.system(THETA + e), key) - getattr(model.system(THETA - e), key))
+            np.testing.assert_allclose(jac[key][i], fd / 2e-6, atol=1e-8, err_msg=(key, i))
+
+
+def test_fix_parameters_keeps_the_matrices():
+    full = model_from_dict(doc("continuous"))
+    keep = ["b", "tau"]
+    small = model_from_dict(fix_parameters(doc("continuous"), keep))
+    assert small.names == ("b", "tau")
+    s_full, s_small = full.system(THETA), small.system(small.theta0)
+    for key in DISCRETE:
+        np.testing.assert_allclose(getattr(s_small, key), getattr(s_full, key), rtol=1e-14)
+
+
+def _modes(A):
+    ev = np.linalg.eigvals(A)
+    osc = sorted((abs(e), -e.real / abs(e)) for e in ev if e.imag > 1e-9)
+    real = sorted(-e.real for e in ev if abs(e.imag) <= 1e-9)
+    return osc, real
+
+
+@pytest.mark.parametrize("column", ["smoothing", "dlr"])
+def test_bo105_truth_reproduces_table4(column):
+    """BO105 reconstruction: eigenvalues of the 8 rigid-body states vs Table 4, within the
+    tolerances that separate a right reconstruction from a wrong one (≤ 1 % on the Dutch
+    roll ω, ζ, phugoid ω and the 8.5, 4.3, 0.70 poles; ≤ 3 % on phugoid ζ; spiral ±0.001)."""
+    sc = find_scenario("bo105-3211")
+    model = sc.truth
+    with open(REFERENCE / "bo105_derivatives.csv") as fh:
+        table = {r["derivative"]: float(r[column]) for r in csv.DictReader(fh)}
+    with open(REFERENCE / "bo105_modes.csv") as fh:
+        modes = {(r["mode"], r["kind"]): float(r[column]) for r in csv.DictReader(fh)}
+    theta = np.array([table.get(n, p.true) for n, p in zip(model.names, model.parameters)])
+    A = model.evaluate(theta).values["A"][:8, :8]
+    (phug_w, phug_z), (dr_w, dr_z) = _modes(A)[0]
+    spiral, heave, pitch, roll = _modes(A)[1]
+    assert dr_w == pytest.approx(modes[("dutch_roll", "omega_rad_s")], rel=0.01)
+    assert dr_z == pytest.approx(modes[("dutch_roll", "zeta")], rel=0.01)
+    assert phug_w == pytest.approx(modes[("phugoid", "omega_rad_s")], rel=0.01)
+    assert phug_z == pytest.approx(modes[("phugoid", "zeta")], rel=0.03)
+    assert roll == pytest.approx(modes[("roll_subsidence", "real_pole_1_s")], rel=0.01)
+    assert pitch == pytest.approx(modes[("pitch_subsidence", "real_pole_1_s")], rel=0.01)
+    assert heave == pytest.approx(modes[("pitch_heave", "real_pole_1_s")], rel=0.01)
+    assert spiral == pytest.approx(modes[("spiral", "real_pole_1_s")], abs=0.001)
+    assert model.p == 58 and model.n == 12 and len(model.outputs) == 11
