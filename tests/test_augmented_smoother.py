@@ -288,3 +288,20 @@ def test_cli_identify_end_to_end(tmp_path, capsys):
     assert doc["passes"]["augmented_smoother"] == doc["iterations"] + 1
     a = doc["parameters"]["a"]
     assert abs(a["estimate"] - 0.9032) < 0.001 and 0.005 < a["crb"] < 0.02
+
+
+def test_active_bound_gives_the_constrained_minimum():
+    """With a ≤ 0.88 (below the free optimum) θ̂ is (0.88, argmin_h J*(0.88, h)); the 1-D
+    reference minimizes smoothing-id's J* (MATH §2) by Brent's method."""
+    from scipy.optimize import minimize_scalar
+    model, ds = scalar()
+    model = replace(model, parameters=(replace(model.parameters[0], upper=0.88),
+                                       model.parameters[1]))
+    problem = Problem(model, ds)
+    ref = minimize_scalar(lambda h: SID.cost_and_gradient(problem, np.array([0.88, h]))[0],
+                          bracket=(0.4, 0.6), tol=1e-10)
+    aug, _ = fit("augmented-smoother", model, ds, **TIGHT)
+    assert aug.converged, aug.message
+    assert aug.estimates[0] == 0.88
+    assert aug.estimates[1] == pytest.approx(ref.x, abs=1e-6)
+    assert aug.cost == pytest.approx(ref.fun, rel=1e-10)
