@@ -173,6 +173,31 @@ def write_csv(path, columns, rows):
     atomic_write(path, buf.getvalue())
 
 
+def contour_rows(scenario, methods):
+    """Each method's cost on the [bench.grid] of two parameters (Fig. 1), first variant,
+    first seed; the other parameters stay at their start values."""
+    grid = bench_settings(scenario).get("grid")
+    if not grid:
+        return []
+    variant = scenario.variants[0]
+    model = scenario.model(variant)
+    dataset = scenario.simulate(int(scenario.doc.get("simulation", {}).get("seed", 0)))
+    (n1, (lo1, hi1, k1)), (n2, (lo2, hi2, k2)) = list(grid.items())[:2]
+    i1, i2 = model.names.index(n1), model.names.index(n2)
+    rows = []
+    for m in methods:
+        method = get_method(m)
+        opts = method_options(scenario, method)
+        for v1 in np.linspace(lo1, hi1, int(k1)):
+            for v2 in np.linspace(lo2, hi2, int(k2)):
+                theta = model.theta0.copy()
+                theta[i1], theta[i2] = v1, v2
+                with np.errstate(all="ignore"):
+                    J, _ = method.evaluate(Problem(model, dataset), theta, opts)
+                rows.append([scenario.name, variant, m, n1, v1, n2, v2, J])
+    return rows
+
+
 def available(methods):
     reg = registry()
     return [m for m in methods if m in reg and reg[m].cls is not None]
@@ -184,10 +209,12 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
     settings = bench_settings(scenario)
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
-    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": []}
+    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
+            "contours": contour_rows(scenario, methods)}
     claims = paper_claims() if name == "scalar-doublet" else {}
     for variant in scenario.variants:
-        stats, results, model = time_methods(scenario, variant, base, methods, repeats)
+        stats, results, model = time_methods(scenario, variant, base, methods,
+                                             repeats or int(settings.get("repeats", 30)))
         for m in methods:
             cell = Cell(scenario.name, variant, m, base)
             out = rows_for(cell, scenario, model, results[m], stats[(m, "total")][0],
@@ -251,6 +278,9 @@ def write_results(out, rows):
     write_csv(out / "table1.csv", ["variant", "parameter", "method", "estimate", "crb",
                                    "paper_estimate", "paper_crb"], list(table1_rows(rows)))
     write_trace(out / "trace.csv", rows["trace"])
+    if rows.get("contours"):
+        write_csv(out / "contours.csv", ["scenario", "variant", "method", "param_x", "x",
+                                         "param_y", "y", "cost"], rows["contours"])
 
 
 def write_trace(path, trace_rows):
@@ -275,7 +305,8 @@ def run_bench(args):
         get_method(m)
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     special = {"perf", "scaling"}
-    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": []}
+    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
+            "contours": []}
     for name in names:
         if name in special:
             continue
@@ -284,11 +315,13 @@ def run_bench(args):
         if name in special:
             continue
         part = run_scenario(name, methods, args.seeds, args.jobs,
-                            repeats=5 if args.quick else 30)
+                            repeats=5 if args.quick else None)
         for k, v in part.items():
             rows[k] += v
     out = Path(args.output)
     if any(rows.values()):
         write_results(out, rows)
+        from .report import write_report
+        write_report(out)
     print(f"wrote {out}")
     return 0

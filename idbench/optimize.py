@@ -96,7 +96,7 @@ def wolfe_line_search(evaluate, theta, direction, f0, g0, alpha0=1.0, max_alpha=
         return pt[1] <= f0 + c1 * pt[0] * d0 and abs(pt[3]) <= -c2 * d0
 
     prev = (0.0, f0, g0, d0)
-    a = min(alpha0, 0.99 * max_alpha)
+    a = min(alpha0, max_alpha)
     while evals < max_evals:
         cur = phi(a)
         if not math.isfinite(cur[1]):
@@ -108,10 +108,10 @@ def wolfe_line_search(evaluate, theta, direction, f0, g0, alpha0=1.0, max_alpha=
             return done(True)
         if cur[3] >= 0:
             return done(_zoom(phi, cur, prev, f0, d0, c1, wolfe, evals, max_evals))
-        if a >= 0.99 * max_alpha:
+        if a >= max_alpha:
             return done(True)
         prev = cur
-        a = min(4.0 * a, 0.99 * max_alpha)
+        a = min(4.0 * a, max_alpha)
     return done(False)
 
 
@@ -157,7 +157,34 @@ def first_step_length(theta, g):
     return min(1.0, scale / max(float(np.max(np.abs(g))), 1e-300))
 
 
-def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None,
+def at_rounding_level(f, g, d):
+    """The decrease predicted along d, −∇Jᵀd, is below what J can resolve (1e-12 |J|)."""
+    return -float(g @ d) <= 1e-12 * max(abs(f), 1e-300)
+
+
+def projected_direction(Hk, g, theta, lo, hi):
+    """−H∇J restricted to the parameters not held at a bound (an active bound is one the
+    step would cross); the reduced direction uses H's free block. Returns (d, free)."""
+    free = np.ones(theta.size, dtype=bool)
+    for _ in range(theta.size + 1):
+        d = np.zeros_like(theta)
+        d[free] = -Hk[np.ix_(free, free)] @ g[free]
+        blocked = free & (((theta <= lo) & (d < 0)) | ((theta >= hi) & (d > 0)))
+        if not blocked.any():
+            return d, free
+        free &= ~blocked
+    return np.zeros_like(theta), free
+
+
+def max_step(theta, d, lo, hi):
+    """Largest α with θ + α d inside [lo, hi] (∞ without bounds)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = np.where(d > 0, (hi - theta) / d, np.inf)
+        dn = np.where(d < 0, (lo - theta) / d, np.inf)
+    return float(min(np.min(up, initial=np.inf), np.min(dn, initial=np.inf)))
+
+
+def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
                  scale_h0=True):
     """Paper eq. 10 with the rank-two update (B4): θ ← θ − α H ∇J, H_0 = I.
 
@@ -165,8 +192,9 @@ def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None,
     is rescaled by pᵀq/qᵀq before the first update (Nocedal & Wright eq. 6.20), which
     removes the units of θ and J from H; without it H_0 = I exactly (the paper's choice).
     ``evaluate(θ)`` → (J, ∇J) (J = inf where the model cannot be evaluated);
-    ``max_step(θ, d)`` bounds α (parameter bounds); ``iteration`` builds a trace entry.
-    Stops by :func:`converged_by` on J.
+    ``bounds`` (lo, hi): parameters at a bound that the step would cross are held there
+    (projected direction) and steps stop at the first bound; ``iteration`` builds a trace
+    entry. Stops by :func:`converged_by` on J.
     """
     from .result import Iteration
     iteration = iteration or Iteration
@@ -180,30 +208,41 @@ def quasi_newton(evaluate, theta0, max_iter, tol, max_step=None, iteration=None,
     message = f"reached max_iter = {max_iter}"
     converged = False
     it = 0
+    lo, hi = bounds if bounds is not None else (np.full(theta.size, -np.inf),
+                                                 np.full(theta.size, np.inf))
+    identity = np.eye(theta.size)
     while it < max_iter:
-        d = -Hk @ g
+        d, free = projected_direction(Hk, g, theta, lo, hi)
         if not g @ d < 0:
-            Hk = np.eye(theta.size)
-            d = -g
+            Hk = identity
+            d, free = projected_direction(Hk, g, theta, lo, hi)
         if not np.any(d):
-            converged, message = True, "gradient is zero"
+            converged = True
+            message = ("gradient is zero" if free.all() else
+                       "projected gradient is zero (parameters held at bounds: "
+                       + ", ".join(str(i) for i in np.flatnonzero(~free)) + ")")
             break
-        limit = max_step(theta, d) if max_step else math.inf
-        alpha0 = first_step_length(theta, g) if it == 0 else 1.0
-        ls = wolfe_line_search(evaluate, theta, d, f, g, alpha0=alpha0, max_alpha=limit)
-        if ls.alpha == 0.0 and not np.array_equal(Hk, np.eye(theta.size)):
-            Hk = np.eye(theta.size)  # a stale H: restart once in the steepest-descent direction
-            ls = wolfe_line_search(evaluate, theta, -g, f, g,
-                                   alpha0=first_step_length(theta, g),
-                                   max_alpha=max_step(theta, -g) if max_step else math.inf)
-            d = -g
+        alpha0 = first_step_length(theta, d) if it == 0 else 1.0
+        ls = wolfe_line_search(evaluate, theta, d, f, g, alpha0=alpha0,
+                               max_alpha=max_step(theta, d, lo, hi))
+        if ls.alpha == 0.0 and at_rounding_level(f, g, d):
+            converged, message = True, "no lower cost at machine precision"
+            break
+        if ls.alpha == 0.0 and not np.array_equal(Hk, identity):
+            # a stale H: restart once in the steepest-descent direction
+            d_sd, free = projected_direction(identity, g, theta, lo, hi)
+            ls = wolfe_line_search(evaluate, theta, d_sd, f, g,
+                                   alpha0=first_step_length(theta, d_sd),
+                                   max_alpha=max_step(theta, d_sd, lo, hi))
+            if ls.alpha > 0.0:
+                Hk, d = identity, d_sd
         if ls.alpha == 0.0:
             message = "line search found no lower cost"
             converged = False
             break
         it += 1
-        step = ls.alpha * d
-        theta_new = theta + step
+        theta_new = np.clip(theta + ls.alpha * d, lo, hi)
+        step = theta_new - theta
         g_new = ls.g
         if it == 1 and scale_h0:
             y = g_new - g

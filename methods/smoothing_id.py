@@ -56,7 +56,7 @@ class SmoothingIdentification(Method):
         steady = options["steady_state"]
         run = quasi_newton(lambda th: cost_and_gradient(problem, th, steady),
                            problem.model.theta0, options["max_iter"], options["tol"],
-                           max_step=problem.max_step)
+                           bounds=problem.bounds())
         x0s = []
         cost_and_gradient(problem, run.theta, steady, keep=x0s)
         message = run.message
