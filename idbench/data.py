@@ -6,6 +6,7 @@ import math
 import os
 import tempfile
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,21 @@ class Maneuver:
     @property
     def N(self):
         return self.z.shape[0]
+
+    @cached_property
+    def patterns(self):
+        """:func:`measurement_patterns` of the mask, computed once per maneuver."""
+        return measurement_patterns(self.mask)
+
+
+def measurement_patterns(mask):
+    """(pattern index per sample, −1 where nothing is measured; the distinct masks)."""
+    if mask.all():
+        return np.zeros(mask.shape[0], dtype=np.int64), np.ones((1, mask.shape[1]), bool)
+    uniq, inv = np.unique(mask, axis=0, return_inverse=True)
+    inv = inv.reshape(-1).astype(np.int64)
+    inv[~uniq.any(axis=1)[inv]] = -1
+    return inv, uniq
 
 
 @dataclass(frozen=True)

@@ -172,3 +172,35 @@ def _combine(ga, wa, gb, wb):
     for k, d in gb.items():
         out[k] = out.get(k, 0.0) + wb * d
     return out
+
+
+def affine_form(expr):
+    """(c, {name: coefficient}) if the expression is affine in the parameters, else None
+    (products with at most one non-constant factor, divisions by constants)."""
+    return _affine(expr.tree)
+
+
+def _affine(node):
+    kind = node[0]
+    if kind == "num":
+        return node[1], {}
+    if kind == "name":
+        return 0.0, {node[1]: 1.0}
+    if kind == "neg":
+        sub = _affine(node[1])
+        return None if sub is None else (-sub[0], {k: -v for k, v in sub[1].items()})
+    a, b = _affine(node[1]), _affine(node[2])
+    if a is None or b is None:
+        return None
+    if kind in "+-":
+        sign = 1.0 if kind == "+" else -1.0
+        return a[0] + sign * b[0], _combine(a[1], 1.0, b[1], sign)
+    if kind == "*":
+        if not a[1]:
+            return a[0] * b[0], {k: a[0] * v for k, v in b[1].items()}
+        if not b[1]:
+            return a[0] * b[0], {k: b[0] * v for k, v in a[1].items()}
+        return None
+    if b[1] or b[0] == 0.0:
+        return None
+    return a[0] / b[0], {k: v / b[0] for k, v in a[1].items()}

@@ -147,6 +147,43 @@ class Model:
         return mean, weight
 
     # -- matrices ------------------------------------------------------------------
+    def _structure(self):
+        """θ-independent layout of the expression matrices, flattened in ``keys`` order:
+        affine entries become one scatter (their derivatives are constants); the others are
+        evaluated through their parse trees."""
+        st = self._cache.get("structure")
+        if st is not None:
+            return st
+        from .expr import affine_form
+        index = {name: i for i, name in enumerate(self.names)}
+        keys, offsets, const = tuple(self.matrices), {}, []
+        aff_pos, aff_par, aff_coef, general, offset = [], [], [], [], 0
+        for key in keys:
+            mat = self.matrices[key]
+            offsets[key] = (offset, mat.constant.size, mat.constant.shape)
+            flat = mat.constant.ravel().copy()
+            cols = mat.constant.shape[1]
+            for r, c, ex in mat.entries:
+                pos = offset + r * cols + c
+                form = affine_form(ex)
+                if form is None:
+                    general.append((pos, key, ex))
+                    continue
+                flat[r * cols + c] = form[0]
+                for name, coef in form[1].items():
+                    aff_pos.append(pos)
+                    aff_par.append(index[name])
+                    aff_coef.append(coef)
+            const.append(flat)
+            offset += flat.size
+        st = dict(keys=keys, offsets=offsets, size=offset,
+                  const=np.concatenate(const) if const else np.zeros(0),
+                  aff_pos=np.array(aff_pos, dtype=np.int64),
+                  aff_par=np.array(aff_par, dtype=np.int64), aff_coef=np.array(aff_coef),
+                  general=general, index=index)
+        self._cache["structure"] = st
+        return st
+
     def evaluate(self, theta):
         """:class:`Evaluation` at θ (the last one is cached: methods ask for the system and
         then for the pull-back at the same θ)."""
@@ -155,22 +192,29 @@ class Model:
         last = cache[0]
         if last is not None and np.array_equal(last.theta, theta):
             return last
-        values = dict(zip(self.names, (float(t) for t in theta)))
-        index = {name: i for i, name in enumerate(self.names)}
-        mats, pos, par, dval, offset = {}, [], [], [], 0
-        for key, mat in self.matrices.items():
-            try:
-                value, derivs = mat.evaluate(values)
-            except ExprError as exc:
-                raise InputError(self.source, f"matrices.{key}",
-                                 f"{exc} at θ = {values}") from None
-            cols = value.shape[1]
-            for r, c, name, d in derivs:
-                pos.append(offset + r * cols + c)
-                par.append(index[name])
-                dval.append(d)
-            mats[key] = value
-            offset += value.size
+        st = self._structure()
+        flat = st["const"] + np.bincount(st["aff_pos"], weights=st["aff_coef"] *
+                                         theta[st["aff_par"]], minlength=st["size"])
+        pos, par, dval = [st["aff_pos"]], [st["aff_par"]], [st["aff_coef"]]
+        if st["general"]:
+            values = dict(zip(self.names, (float(t) for t in theta)))
+            gp, gi, gd = [], [], []
+            for p_, key, ex in st["general"]:
+                try:
+                    v, g = ex.evaluate(values)
+                except ExprError as exc:
+                    raise InputError(self.source, f"matrices.{key}",
+                                     f"{exc} at θ = {values}") from None
+                flat[p_] = v
+                for name, d in g.items():
+                    gp.append(p_)
+                    gi.append(st["index"][name])
+                    gd.append(d)
+            pos.append(np.array(gp, dtype=np.int64))
+            par.append(np.array(gi, dtype=np.int64))
+            dval.append(np.array(gd))
+        mats = {k: flat[o:o + size].reshape(shape)
+                for k, (o, size, shape) in st["offsets"].items()}
         Mc = None
         if self.time == "continuous":
             n, nu = self.n, len(self.inputs)
@@ -181,8 +225,8 @@ class Model:
         else:
             disc = mats
         system = System(*(np.ascontiguousarray(disc[k]) for k in DISCRETE), self.Q, self.R)
-        ev = Evaluation(theta.copy(), mats, tuple(mats), np.array(pos, dtype=np.int64),
-                        np.array(par, dtype=np.int64), np.array(dval), system, Mc)
+        ev = Evaluation(theta.copy(), mats, st["keys"], np.concatenate(pos),
+                        np.concatenate(par), np.concatenate(dval), system, Mc)
         cache[0] = ev
         return ev
 

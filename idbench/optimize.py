@@ -166,6 +166,8 @@ def projected_direction(Hk, g, theta, lo, hi):
     """−H∇J restricted to the parameters not held at a bound (an active bound is one the
     step would cross); the reduced direction uses H's free block. Returns (d, free)."""
     free = np.ones(theta.size, dtype=bool)
+    if not (np.any(theta <= lo) or np.any(theta >= hi)):
+        return -Hk @ g, free
     for _ in range(theta.size + 1):
         d = np.zeros_like(theta)
         d[free] = -Hk[np.ix_(free, free)] @ g[free]
@@ -178,6 +180,8 @@ def projected_direction(Hk, g, theta, lo, hi):
 
 def max_step(theta, d, lo, hi):
     """Largest α with θ + α d inside [lo, hi] (∞ without bounds)."""
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return math.inf
     with np.errstate(divide="ignore", invalid="ignore"):
         up = np.where(d > 0, (hi - theta) / d, np.inf)
         dn = np.where(d < 0, (lo - theta) / d, np.inf)

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from . import kernels
+from .data import measurement_patterns as patterns  # noqa: F401  (re-exported)
 
 
 @dataclass(frozen=True)
@@ -22,25 +23,6 @@ class Smoothed:
     lam: np.ndarray
     r: np.ndarray
     cost: float
-
-
-def patterns(mask):
-    """(pattern index per sample, -1 where nothing is measured; the distinct masks)."""
-    key = mask.tobytes(), mask.shape
-    return _patterns(key)
-
-
-@lru_cache(maxsize=64)
-def _patterns(key):
-    raw, shape = key
-    mask = np.frombuffer(raw, dtype=bool).reshape(shape)
-    if mask.all():
-        return np.zeros(shape[0], dtype=np.int64), np.ones((1, shape[1]), dtype=bool)
-    uniq, inv = np.unique(mask, axis=0, return_inverse=True)
-    inv = inv.reshape(-1).astype(np.int64)
-    empty = ~uniq.any(axis=1)
-    inv[empty[inv]] = -1
-    return inv, uniq
 
 
 def pattern_matrices(H, R, masks):
@@ -88,7 +70,7 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
     freezes the gains where the backward Riccati recursion has converged (see
     :func:`backward_pass`): the same result to ~1e-13, at O(n²) per sample on long records.
     """
-    pat, masks = patterns(maneuver.mask)
+    pat, masks = maneuver.patterns
     W, L, Rt = pattern_matrices(system.H, system.R, masks)
     full = np.flatnonzero(masks.all(axis=1))
     return smooth_arrays(system.Phi[None], system.Gamma_u, system.Gamma_w, system.H[None],

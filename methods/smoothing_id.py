@@ -54,11 +54,22 @@ class SmoothingIdentification(Method):
 
     def fit(self, problem, options):
         steady = options["steady_state"]
-        run = quasi_newton(lambda th: cost_and_gradient(problem, th, steady),
-                           problem.model.theta0, options["max_iter"], options["tol"],
+        last = {}
+
+        def evaluate(theta):  # keeps the smoothed x̂_0 of the latest point: no extra pass
+            x0s = []
+            out = cost_and_gradient(problem, theta, steady, keep=x0s)
+            if len(last) > 32:
+                last.pop(next(iter(last)))
+            last[theta.tobytes()] = x0s
+            return out
+
+        run = quasi_newton(evaluate, problem.model.theta0, options["max_iter"], options["tol"],
                            bounds=problem.bounds())
-        x0s = []
-        cost_and_gradient(problem, run.theta, steady, keep=x0s)
+        x0s = last.get(run.theta.tobytes())
+        if x0s is None:
+            x0s = []
+            cost_and_gradient(problem, run.theta, steady, keep=x0s)
         message = run.message
         if options["crb"] == "bfgs":
             crb = np.sqrt(np.clip(np.diag(run.inverse_hessian), 0, None))

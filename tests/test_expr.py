@@ -67,3 +67,18 @@ def test_fuzz_parse_or_clear_error(text):
         return
     assert isinstance(value, float)
     assert set(grad) <= ex.names
+
+
+@pytest.mark.parametrize("text, affine", [
+    ("a", True), ("-a/4 + 2", True), ("3*(a - b)", True), ("(a + 1)/2", True),
+    ("a*b", False), ("-1/tau", False), ("a/(1+b)", False), ("2*3*a", True),
+])
+def test_affine_form_agrees_with_evaluation(text, affine):
+    from idbench.expr import affine_form
+    ex = Expr(text)
+    form = affine_form(ex)
+    assert (form is not None) == affine
+    if form is not None:
+        value, grad = ex.evaluate(VALUES)
+        assert form[0] + sum(c * VALUES[k] for k, c in form[1].items()) == pytest.approx(value)
+        assert {k: v for k, v in grad.items() if v} == pytest.approx(form[1])

@@ -1,0 +1,179 @@
+"""Figures and REPORT.md from a results folder's CSV files only (CONTRACT §4).
+
+Every reproduced number is set beside the paper's (reference/*.csv, the paper's Table 1 and
+§III text). Nothing here runs a method.
+"""
+from __future__ import annotations
+
+import math
+import platform
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .data import atomic_write
+
+PAPER_ITERATIONS = {"filter-error-ml": 6, "smoothing-id": 6, "augmented-smoother": 4}
+SHORT = {"smoothing-id": "SI", "filter-error-ml": "ML", "augmented-smoother": "NL"}
+
+
+def _read(folder, name):
+    path = folder / name
+    return pd.read_csv(path) if path.exists() and path.stat().st_size else None
+
+
+def _fmt(v, digits=4):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return f"{v:.{digits}f}"
+
+
+def _table(header, rows):
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _figures(folder, trace, contours):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    made = []
+    scalar = trace[trace.scenario == "scalar-doublet"] if trace is not None else None
+    if contours is not None and scalar is not None and len(scalar):
+        methods = list(dict.fromkeys(contours.method))
+        fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4), squeeze=False)
+        variant = contours.variant.iloc[0]
+        first = scalar[(scalar.variant == variant) & (scalar.iteration == 0)]
+        first = first[first.seed == first.seed.min()]
+        px, py = contours.param_x.iloc[0], contours.param_y.iloc[0]
+        for ax, m in zip(axes[0], methods):
+            c = contours[contours.method == m]
+            xs, ys = np.unique(c.x), np.unique(c.y)
+            Z = c.pivot_table(index="y", columns="x", values="cost").values
+            levels = np.quantile(Z[np.isfinite(Z)], np.linspace(0.02, 0.9, 14))
+            ax.contour(xs, ys, Z, levels=np.unique(levels), cmap="viridis", linewidths=0.8)
+            for _, row in first.iterrows():
+                g = np.array([row[f"grad_{px}"], row[f"grad_{py}"]])
+                d = -g / np.linalg.norm(g) * 0.12
+                ax.annotate("", xy=(row[f"theta_{px}"] + d[0], row[f"theta_{py}"] + d[1]),
+                            xytext=(row[f"theta_{px}"], row[f"theta_{py}"]),
+                            arrowprops=dict(arrowstyle="->", lw=1.6,
+                                            color={"SI": "C3", "ML": "C0", "NL": "C2"}.get(
+                                                SHORT.get(row.method, ""), "k")))
+                ax.text(row[f"theta_{px}"] + d[0], row[f"theta_{py}"] + d[1],
+                        SHORT.get(row.method, row.method), fontsize=8)
+            ax.set(title=f"{m} cost", xlabel=px, ylabel=py)
+        fig.suptitle(f"Fig. 1 — initial gradient directions (−∇J) at the start, {variant}")
+        fig.tight_layout()
+        fig.savefig(folder / "fig1_gradients.png", dpi=110)
+        plt.close(fig)
+        made.append("fig1_gradients.png")
+    if scalar is not None and len(scalar):
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+        sel = scalar[(scalar.variant == scalar.variant.iloc[0])]
+        sel = sel[sel.seed == sel.seed.min()]
+        for m, grp in sel.groupby("method", sort=False):
+            a1.plot(grp.iteration, grp.cost_normalized, "o-", label=m)
+            a2.plot(grp.iteration, grp.theta_a, "o-", label=m)
+        a1.set(yscale="log", xlabel="iteration", ylabel="J / J(0)",
+               title="Fig. 2a — normalized performance measure")
+        a2.axhline(0.9, color="grey", lw=0.8, ls="--")
+        a2.set(xlabel="iteration", ylabel="a", title="Fig. 2b — convergence of a")
+        a1.legend()
+        fig.tight_layout()
+        fig.savefig(folder / "fig2_convergence.png", dpi=110)
+        plt.close(fig)
+        made.append("fig2_convergence.png")
+    return made
+
+
+def _monte_carlo(est):
+    """Per scenario, variant, method, parameter: mean and std of θ̂, mean CRB, and the
+    coverage P(|θ̂ − θ| ≤ 1.96 CRB) over the seeds."""
+    est = est.dropna(subset=["truth"])
+    rows = []
+    for key, g in est.groupby(["scenario", "variant", "method", "parameter"], sort=False):
+        n = g.seed.nunique()
+        if n < 2:
+            continue
+        ok = np.isfinite(g.crb)
+        cover = np.mean(np.abs(g.estimate - g.truth)[ok] <= 1.96 * g.crb[ok]) if ok.any() else \
+            math.nan
+        rows.append(list(key) + [n, g.estimate.mean(), g.estimate.std(ddof=1), g.crb.mean(),
+                                 g.truth.iloc[0], cover])
+    return rows
+
+
+def write_report(folder):
+    """REPORT.md and the figures for the CSV files in ``folder``."""
+    folder = Path(folder)
+    runs, est = _read(folder, "runs.csv"), _read(folder, "estimates.csv")
+    ratios, table1 = _read(folder, "ratios.csv"), _read(folder, "table1.csv")
+    trace, contours = _read(folder, "trace.csv"), _read(folder, "contours.csv")
+    timing = _read(folder, "timing.csv")
+    figures = _figures(folder, trace, contours)
+    lines = ["# idbench — reproduction report", "",
+             f"Generated by `idbench report` from the CSV files in this folder "
+             f"({platform.machine()}, Python {platform.python_version()}). Paper: *Parameter "
+             "Identification of Linear Systems Based on Smoothing*, §III (scalar example).", ""]
+    if table1 is not None and len(table1):
+        lines += ["## Table 1 — estimates and Cramér–Rao bounds (first seed)", "",
+                  "The paper's noise realization is not available: estimates differ by the "
+                  "realization, CRBs should not (goal: within 15 % of the paper's).", ""]
+        rows = []
+        for _, r in table1.iterrows():
+            rel = r.crb / r.paper_crb - 1 if r.paper_crb else math.nan
+            rows.append([r.variant, r.parameter, r.method, _fmt(r.estimate), _fmt(r.paper_estimate),
+                         _fmt(r.crb), _fmt(r.paper_crb), f"{100 * rel:+.1f} %"])
+        lines += [_table(["variant", "θ", "method", "estimate", "paper", "CRB", "paper CRB",
+                          "CRB vs paper"], rows), ""]
+    if ratios is not None and len(ratios):
+        lines += ["## CPU ratios (smoothing-id / baseline), measured side by side", "",
+                  "Process CPU time, BLAS pinned to one thread, numba compiled before timing, "
+                  "repeats interleaved across methods, medians. *gradient*: one cost-and-"
+                  "gradient evaluation at the start values; *total*: the whole "
+                  "identification.", ""]
+        rows = [[r.scenario, r.variant, r.measure, f"SI/{SHORT.get(r.baseline, r.baseline)}",
+                 _fmt(r.ratio, 3), _fmt(r.paper_ratio, 2),
+                 "yes" if (math.isfinite(r.paper_ratio) and r.ratio <= r.paper_ratio) else
+                 ("no" if math.isfinite(r.paper_ratio) else "–")] for _, r in ratios.iterrows()]
+        lines += [_table(["scenario", "variant", "measure", "ratio", "idbench", "paper",
+                          "≤ paper"], rows), ""]
+    if timing is not None and len(timing):
+        rows = [[r.scenario, r.variant, r.method, r.measure, f"{1e6 * r.median_s:.1f}",
+                 f"{1e6 * r.q25_s:.1f}–{1e6 * r.q75_s:.1f}", int(r.repeats)]
+                for _, r in timing.iterrows()]
+        lines += ["### Timings behind the ratios (µs)", "",
+                  _table(["scenario", "variant", "method", "measure", "median", "IQR",
+                          "repeats"], rows), ""]
+    if runs is not None and len(runs):
+        first = runs.loc[runs.groupby(["scenario", "variant", "method"]).seed.idxmin()]
+        rows = [[r.scenario, r.variant, r.method, int(r.iterations),
+                 PAPER_ITERATIONS.get(r.method, "–") if r.scenario == "scalar-doublet" else "–",
+                 "yes" if r.converged else "no", _fmt(r.cost), int(r.gradient_passes)]
+                for _, r in first.iterrows()]
+        lines += ["## Iterations to convergence (first seed)", "",
+                  "Convergence: J unchanged in four significant digits between iterations "
+                  "(the paper's rule).", "",
+                  _table(["scenario", "variant", "method", "iterations", "paper", "converged",
+                          "J", "passes per gradient"], rows), ""]
+        conv = runs.groupby(["scenario", "variant", "method"]).converged.mean()
+        lines += ["Fraction of runs converged: " + ", ".join(
+            f"{k[2]} {k[1]} {v:.3f}" for k, v in conv.items()), ""]
+    if est is not None and len(est):
+        mc = _monte_carlo(est)
+        if mc:
+            lines += ["## Monte Carlo check of the Cramér–Rao bounds", "",
+                      "Coverage = fraction of seeds with |θ̂ − θ| ≤ 1.96 CRB; 0.95 if the "
+                      "bounds are right and the estimates unbiased and Gaussian. std/CRB near 1 "
+                      "says the bound predicts the scatter.", ""]
+            rows = [[s, v, m, p, n, _fmt(mean), _fmt(std), _fmt(crb), _fmt(t),
+                     _fmt(std / crb if crb else math.nan, 2), _fmt(cov, 3)]
+                    for s, v, m, p, n, mean, std, crb, t, cov in mc]
+            lines += [_table(["scenario", "variant", "method", "θ", "seeds", "mean θ̂",
+                              "std θ̂", "mean CRB", "truth", "std/CRB", "coverage"], rows), ""]
+    if figures:
+        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    atomic_write(folder / "REPORT.md", "\n".join(lines))
