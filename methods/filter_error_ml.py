@@ -1,0 +1,551 @@
+"""Filter-error maximum likelihood (the paper's §III standard of comparison; MATH §3).
+
+Cost of maneuver j, innovations ν_k of a Kalman filter in predictor form:
+
+* ``steady_state=false`` (default): the time-varying filter from (x̄_0, P_0), the exact
+  likelihood J = ½Σ(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|) (per channel: missing outputs are skipped).
+  P_0 = 0 when the initial state is known; a diffuse P_0 is an InputError on
+  ``initial_state.covariance`` (the exact filter needs a proper P_0) unless
+  ``estimate_initial_state`` makes x_0 a parameter;
+* ``steady_state=true``: P from the DARE, K = PHᵀR̄⁻¹, J = ½Σν_kᵀR̄⁻¹ν_k + ½N ln|R̄| (eq. 11),
+  started at x̄_0 whatever P_0 (the paper's approximation). At a sample with only the
+  outputs s present the gain is PH_sᵀR̄_ss⁻¹ with the same steady P.
+
+Total J_T = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j J_j.
+
+Gradients, one pass through the data per parameter and maneuver (``sensitivity``; default
+analytic for the steady filter, perturbation for the time-varying one):
+
+* analytic, steady: the sensitivity filter of MATH §3, ∂P from the discrete Lyapunov
+  equation, ∂K and ∂R̄ exactly; analytic, time varying: ∂P_k propagated beside P_k (the
+  exact derivative of the Riccati recursion, see idbench.filtering.tv_sensitivity);
+* perturbation (Milne): one filter run at θ + δe_i per parameter, δ = 1e-7·max(1, |θ_i|),
+  FORWARD differences of the innovations and of their covariances, ∂ν ≈ (ν(θ+δe_i) − ν)/δ
+  (first-order accurate; p + 1 filter passes per gradient, like the analytic variant).
+
+With known Q, R (``innovation_covariance=riccati``) the gradient is exact:
+Σ νᵀR̄⁻¹∂ν − ½Σ νᵀR̄⁻¹∂R̄R̄⁻¹ν + ½Σ tr(R̄⁻¹∂R̄) (R̄ → Σ_k for the time-varying filter).
+``innovation_covariance=estimated`` is the MMLE3 relaxation: the gain still comes from the
+model's Q, R, but the weighting R̄ is eq. 13, R̄ = (1/N)Σν_kν_kᵀ (pooled over maneuvers with
+α_j, over the fully measured samples), held fixed during the θ step (gradient eq. 12,
+information eq. 14 without the ln|R̄| term) and re-estimated at every new θ. The reported
+cost is then the concentrated likelihood J(θ, R̄(θ)); by the envelope theorem its
+gradient is exactly eq. 12 when every measured sample is complete (with partially
+measured samples R̄ is not the exact minimizer and eq. 12 is an approximation).
+
+Step (modified Newton–Raphson / Gauss–Newton): θ ← θ − M⁻¹∇J with the information matrix of
+eq. 14, M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with known noise, + Θ⁻¹), the
+step halved while the cost does not fall (a point where the filter cannot be computed counts
+as a rise); stop by idbench.optimize.converged_by (the paper's four digits when ``tol`` is
+None, with the Gauss–Newton predicted decrease ½∇JᵀM⁻¹∇J as guard). CRB = sqrt(diag(M⁻¹))
+at the final θ (Cholesky; inf where M is singular).
+
+``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (the filter
+starts from it with P_0 = 0; a proper model P_0 adds ½(x_0−x̄_0)ᵀP_0⁻¹(x_0−x̄_0)); maneuver
+j's x_0 sensitivities run on maneuver j only (∂x̄_0 = e_l).
+
+Pass counting: ``filter`` += 1 per maneuver per filter pass (also trial points of the step
+control, which need no sensitivities), ``sensitivity`` += 1 per parameter per maneuver.
+One gradient costs (p + 1) passes per maneuver, p counting that maneuver's n initial-state
+parameters when estimated. The information matrix is accumulated over time chunks so that
+its memory stays bounded (CHUNK_DOUBLES) on long records; each parameter still makes one
+pass. ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when estimated, its passes still
+made) or the full vector [θ; x_0 per maneuver], and returns the gradient of the same length.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from idbench import filtering as flt
+from idbench.errors import InputError
+from idbench.method import Method, Option
+from idbench.optimize import converged_by, crb_from_information
+from idbench.result import FitResult, Iteration
+from idbench.smoother import patterns
+
+CHUNK_DOUBLES = 1 << 23      # bound on the stored sensitivities per chunk (64 MB)
+PERTURB_STEP = 1e-7          # relative forward-difference step of the perturbation variant
+HALVINGS = 30                # step halvings before giving up
+
+_FAIL = (flt.FilterError, LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
+_KEYS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
+
+
+@dataclass(frozen=True)
+class Settings:
+    steady: bool
+    analytic: bool
+    estimated: bool
+    x0_est: bool
+
+    @property
+    def exact_tv(self):
+        """Time-varying filter weighted by its own Σ_k (not by an estimated R̄)."""
+        return not self.steady and not self.estimated
+
+
+def settings(options):
+    steady = bool(options.get("steady_state", False))
+    sens = options.get("sensitivity") or ("analytic" if steady else "perturbation")
+    return Settings(steady, sens == "analytic",
+                    options.get("innovation_covariance") == "estimated",
+                    bool(options.get("estimate_initial_state", False)))
+
+
+class _Setup:
+    """θ-independent pieces: sizes, measurement patterns, P_0, the x_0 layout."""
+
+    def __init__(self, problem, st):
+        model = problem.model
+        self.model = model
+        self.p, self.n, self.m = model.p, model.n, len(model.outputs)
+        self.mans = problem.dataset.maneuvers
+        self.alphas = problem.dataset.weights
+        self.pats = [patterns(man.mask) for man in self.mans]
+        self.x0bar = np.asarray(problem.x0bar, dtype=float)
+        n = self.n
+        if st.x0_est or problem.x0_known:
+            self.P0 = np.zeros((n, n))
+        elif problem.P0inv is None:
+            if not st.steady:
+                raise InputError(model.source, "initial_state.covariance",
+                                 "the exact time-varying filter needs a proper P0 (diffuse "
+                                 "given); use steady_state=true or estimate_initial_state=true")
+            self.P0 = None
+        else:
+            self.P0 = np.array(model.P0, dtype=float)
+        self.x0_prior = problem.P0inv if st.x0_est else None
+        self.size = self.p + (n * len(self.mans) if st.x0_est else 0)
+        self.st = st
+
+    def x0s(self, phi):
+        if not self.st.x0_est:
+            return [self.x0bar] * len(self.mans)
+        p, n = self.p, self.n
+        return [phi[p + j * n:p + (j + 1) * n] for j in range(len(self.mans))]
+
+    def local(self, j):
+        """Global indices of the parameters maneuver j's sensitivities are taken for."""
+        idx = list(range(self.p))
+        if self.st.x0_est:
+            idx += [self.p + j * self.n + l for l in range(self.n)]
+        return idx
+
+
+@dataclass
+class _Nominal:
+    phi: np.ndarray
+    system: object
+    ss: object
+    recs: list
+    cost: float
+
+
+def _system(model, theta):
+    try:
+        return model.system(theta)
+    except InputError as exc:  # an expression that cannot be evaluated at a trial θ
+        raise flt.FilterError(exc.message) from None
+
+
+def _estimate_rbar(setup, recs):
+    """Eq. 13 pooled over maneuvers: R̄ = Σ_j α_j Σ_k ν_kν_kᵀ / Σ_j α_j N_j (complete samples)."""
+    m = setup.m
+    acc, count = np.zeros((m, m)), 0.0
+    for (pat, masks), rec, alpha in zip(setup.pats, recs, setup.alphas):
+        full = np.flatnonzero(masks.all(axis=1))
+        if full.size == 0:
+            continue
+        v = rec["nu"][pat == full[0]]
+        acc += alpha * (v.T @ v)
+        count += alpha * v.shape[0]
+    if not count > 0:
+        raise flt.FilterError("no fully measured sample to estimate R̄ by eq. 13")
+    return flt._sym(acc / count)
+
+
+def filter_pass(problem, setup, phi):
+    """One filter pass per maneuver at φ = [θ; x_0s]: the innovations and J_T (MATH §3)."""
+    st, model = setup.st, setup.model
+    theta = phi[:setup.p]
+    x0s = setup.x0s(phi)
+    system = _system(model, theta)
+    ss = flt.steady_gains(system) if st.steady else None
+    recs = []
+    for j, man in enumerate(setup.mans):
+        pat, masks = setup.pats[j]
+        if st.steady:
+            K = flt.pattern_gains(ss, system.H, masks)
+            xbar, xhat, nu = flt.run_steady_filter(system, K, masks, pat, man.u, man.z, x0s[j])
+            rec = {"K": K, "xbar": xbar, "xhat": xhat, "nu": nu}
+        else:
+            e, S, quad, logdet = flt.run_tv_filter(system, man.mask, man.u, man.z, x0s[j],
+                                                   setup.P0)
+            rec = {"nu": e, "S": S, "quad": quad, "logdet": logdet}
+        problem.passes["filter"] += 1
+        recs.append(rec)
+    Rbar = _estimate_rbar(setup, recs) if st.estimated else ss.Rbar if st.steady else None
+    J, _ = problem.prior_term(theta)
+    for j, rec in enumerate(recs):
+        pat, masks = setup.pats[j]
+        if Rbar is not None:
+            Rt, W, logdet_p = flt.pattern_weights(Rbar, masks)
+            r = np.empty_like(rec["nu"])
+            quad = flt.weigh(Rt, pat, rec["nu"], r)
+            counts = np.bincount(pat[pat >= 0], minlength=masks.shape[0]).astype(float)
+            cost = quad + 0.5 * float(counts @ logdet_p)
+            rec.update(Rt=Rt, W=W, r=r, counts=counts)
+        else:
+            cost = rec["quad"] + 0.5 * rec["logdet"]
+        if setup.x0_prior is not None:
+            d = x0s[j] - setup.x0bar
+            cost += 0.5 * float(d @ setup.x0_prior @ d)
+        J += setup.alphas[j] * cost
+    if not math.isfinite(J):
+        raise flt.FilterError("cost not finite")
+    return _Nominal(np.array(phi, dtype=float), system, ss, recs, float(J))
+
+
+def _perturbed(setup, theta, system, ss):
+    """(δ_i, system, steady state) at θ + δ_i e_i for each θ parameter (−δ_i if + fails)."""
+    out = []
+    for i in range(setup.p):
+        d = PERTURB_STEP * max(1.0, abs(theta[i]))
+        for step in (d, -d):
+            th = theta.copy()
+            th[i] += step
+            try:
+                sys_i = _system(setup.model, th)
+                ss_i = flt.steady_gains(sys_i) if setup.st.steady else None
+                break
+            except _FAIL:
+                sys_i = None
+        if sys_i is None:
+            raise flt.FilterError(f"filter fails on both sides of parameter {i}")
+        out.append((step, sys_i, ss_i))
+    return out
+
+
+def _embedded_blocks(Rbar, masks):
+    """R̄_ss embedded per pattern (patterns, m, m)."""
+    out = np.zeros((masks.shape[0],) + Rbar.shape)
+    for k, sel in enumerate(masks):
+        idx = np.flatnonzero(sel)
+        out[k][np.ix_(idx, idx)] = Rbar[np.ix_(idx, idx)]
+    return out
+
+
+def sensitivities(problem, setup, nom, want_info=True):
+    """∇J_T and the information M (eq. 14) at nom.phi: p sensitivity passes per maneuver."""
+    st, model = setup.st, setup.model
+    p, n, m = setup.p, setup.n, setup.m
+    theta = nom.phi[:p]
+    x0s = setup.x0s(nom.phi)
+    system, ss = nom.system, nom.ss
+    g = np.zeros(setup.size)
+    M = np.zeros((setup.size, setup.size))
+    _, gp = problem.prior_term(theta)
+    g[:p] += gp
+    M[:p, :p] += np.diag(problem.prior_weight)
+    zero = {k: np.zeros_like(getattr(system, k)) for k in _KEYS}
+    if st.analytic:
+        _, jac = model.system(theta, jacobians=True)
+        dsys_theta = [{k: np.ascontiguousarray(jac[k][i]) for k in _KEYS} for i in range(p)]
+        if st.steady:
+            dP, dRbar = flt.steady_derivatives(ss, system, jac)
+    else:
+        pert = _perturbed(setup, theta, system, ss)
+    tv = not st.steady
+    for j, man in enumerate(setup.mans):
+        rec = nom.recs[j]
+        pat, masks = setup.pats[j]
+        locs = setup.local(j)
+        Pj, N = len(locs), man.N
+        npat = masks.shape[0]
+        # per local parameter: system derivatives (analytic) or perturbed system (perturbation)
+        dx0 = np.zeros((Pj, n))
+        steps = np.ones(Pj)
+        psys, pK = [system] * Pj, [rec.get("K")] * Pj
+        dRp = np.zeros((Pj, npat, m, m))   # steady: ∂R̄_ss per pattern (riccati extras)
+        if st.analytic:
+            dsys = dsys_theta + [zero] * (Pj - p)
+            if st.steady:
+                _, dK_t, dR_t = flt.pattern_gains(ss, system.H, masks, dP, jac["H"], dRbar)
+                dK = np.zeros((Pj, npat, n, m))
+                dK[:p], dRp[:p] = dK_t, dR_t
+        else:
+            base = _embedded_blocks(ss.Rbar, masks) if st.steady else None
+            for i in range(p):
+                steps[i], psys[i] = pert[i][0], pert[i][1]
+                if st.steady:
+                    pK[i] = flt.pattern_gains(pert[i][2], psys[i].H, masks)
+                    dRp[i] = (_embedded_blocks(pert[i][2].Rbar, masks) - base) / steps[i]
+        for l in range(Pj - p):
+            if st.analytic:
+                dx0[p + l, l] = 1.0
+            else:
+                steps[p + l] = PERTURB_STEP * max(1.0, abs(x0s[j][l]))
+                dx0[p + l, l] = steps[p + l]
+        # carried states
+        xs = np.tile(np.asarray(x0s[j], float), (Pj, 1))
+        if not st.analytic:
+            xs = xs + dx0
+        dxs = dx0.copy()
+        if tv:
+            Ps = np.tile(setup.P0, (Pj, 1, 1))
+            dPs = np.zeros((Pj, n, n))
+        width = m * (1 + (m if tv else 0))
+        B = max(1, min(N, CHUNK_DOUBLES // max(1, (Pj if want_info else 1) * width)))
+        eps = np.zeros((Pj, B if want_info else 0, m))
+        A = np.zeros((Pj, B if want_info and st.exact_tv else 0, m, m))
+        de = np.empty((B, m))
+        dS = np.empty((B, m, m)) if tv else None
+        buf = None
+        if not st.analytic:  # perturbed filter outputs: x̄, x̂, ν (steady) or e, Σ (time varying)
+            buf = ((np.empty((B, n)), np.empty((B, n)), np.empty((B, m))) if st.steady else
+                   (None, None, np.empty((B, m)), np.empty((B, m, m))))
+        g_loc = np.zeros(Pj)
+        M_loc = np.zeros((Pj, Pj))
+        for k0 in range(0, N, B):
+            k1 = min(N, k0 + B)
+            b = k1 - k0
+            for i in range(Pj):
+                _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys[i], pK[i],
+                                   dsys[i] if st.analytic else None,
+                                   dK[i] if st.analytic and st.steady else None, steps[i],
+                                   k0, k1, xs[i], dxs[i], Ps[i] if tv else None,
+                                   dPs[i] if tv else None, de, dS, buf)
+                if st.exact_tv:
+                    g_loc[i] += flt.whiten_tv(man.mask, rec["nu"], rec["S"], de[:b], dS[:b],
+                                              k0, eps[i, :b], A[i, :b])
+                else:
+                    g_loc[i] += flt.whiten_pattern(rec["W"], pat, rec["r"], de[:b], k0,
+                                                   eps[i, :b])
+            if want_info:
+                E = eps[:, :b].reshape(Pj, -1)
+                M_loc += E @ E.T
+                if st.exact_tv:
+                    Aw = A[:, :b].reshape(Pj, -1)
+                    M_loc += Aw @ Aw.T
+        problem.passes["sensitivity"] += Pj
+        if st.steady and not st.estimated:
+            # ∂R̄ terms of the exact gradient and ½N tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) (MATH §3)
+            r, counts, Rt = rec["r"], rec["counts"], rec["Rt"]
+            Sr = np.zeros((npat, m, m))
+            for k in range(npat):
+                rr = r[pat == k]
+                Sr[k] = rr.T @ rr
+            X = np.einsum("kab,ikbc->ikac", Rt, dRp)
+            g_loc += (-0.5 * np.einsum("ikab,kab->i", dRp, Sr)
+                      + 0.5 * np.einsum("k,ikaa->i", counts, X))
+            if want_info:
+                M_loc += 0.5 * np.einsum("k,ikab,jkba->ij", counts, X, X)
+        alpha = setup.alphas[j]
+        g[locs] += alpha * g_loc
+        M[np.ix_(locs, locs)] += alpha * M_loc
+        if setup.x0_prior is not None:
+            blk = locs[p:]
+            g[blk] += alpha * setup.x0_prior @ (x0s[j] - setup.x0bar)
+            M[np.ix_(blk, blk)] += alpha * setup.x0_prior
+    if not np.all(np.isfinite(g)):
+        raise flt.FilterError("gradient not finite")
+    return g, flt._sym(M)
+
+
+def _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys, pK, dsys, dK, step,
+                       k0, k1, x, dx, P, dP, de, dS, buf):
+    """∂ν (and ∂Σ for the time-varying filter) of one parameter on samples k0..k1-1."""
+    b = k1 - k0
+    if st.analytic and st.steady:
+        flt.steady_sensitivity(system.Phi, system.H, rec["K"], masks, pat, dsys["Phi"],
+                               dsys["Gamma_u"], dsys["H"], dsys["D"], dK, man.u, rec["xbar"],
+                               rec["xhat"], rec["nu"], k0, k1, dx, de[:b])
+    elif st.analytic:
+        dcov = bool(np.any(dsys["Phi"]) or np.any(dsys["Gamma_w"]) or np.any(dsys["H"]))
+        ok = flt.tv_sensitivity(system.Phi, system.Gamma_u, system.Gamma_w, system.H,
+                                system.D, system.Q, system.R, dsys["Phi"], dsys["Gamma_u"],
+                                dsys["Gamma_w"], dsys["H"], dsys["D"], dcov, man.mask, man.u,
+                                man.z, k0, k1, x, P, dx, dP, de[:b], dS[:b])
+        if not ok:
+            raise flt.FilterError("innovation covariance not positive definite")
+    elif st.steady:
+        xb, xh, nu = buf[0][:b], buf[1][:b], buf[2][:b]
+        flt.steady_filter(psys.Phi, psys.Gamma_u, psys.H, psys.D, pK, masks, pat, man.u, man.z,
+                          k0, k1, x, xb, xh, nu)
+        np.subtract(nu, rec["nu"][k0:k1], out=de[:b])
+        de[:b] /= step
+    else:
+        e, S = buf[2][:b], buf[3][:b]
+        _, _, ok = flt.tv_filter(psys.Phi, psys.Gamma_u, psys.Gamma_w, psys.H, psys.D, psys.Q,
+                                 psys.R, man.mask, man.u, man.z, k0, k1, x, P, e, S)
+        if not ok:
+            raise flt.FilterError("innovation covariance not positive definite")
+        np.subtract(e, rec["nu"][k0:k1], out=de[:b])
+        de[:b] /= step
+        np.subtract(S, rec["S"][k0:k1], out=dS[:b])
+        dS[:b] /= step
+
+
+def _direction(M, g, free=None):
+    """Gauss–Newton step d = −M⁻¹g (Cholesky; a little Levenberg damping if singular)."""
+    size = g.size
+    free = np.ones(size, bool) if free is None else free
+    d = np.zeros(size)
+    if not free.any():
+        return d
+    Mf = M[np.ix_(free, free)]
+    scale = max(float(np.max(np.abs(np.diag(Mf)), initial=0.0)), 1e-300)
+    for lam in (0.0, 1e-12, 1e-9, 1e-6, 1e-3, 1.0):
+        try:
+            c = cho_factor(Mf + lam * scale * np.eye(Mf.shape[0]))
+        except LinAlgError:
+            continue
+        d[free] = -cho_solve(c, g[free])
+        return d
+    d[free] = -g[free] / scale
+    return d
+
+
+def _predicted(M, g, d):
+    """Decrease the Gauss–Newton model predicts along d: −(∇Jᵀd + ½dᵀMd) (≥ 0)."""
+    return max(-(float(g @ d) + 0.5 * float(d @ M @ d)), 0.0)
+
+
+class FilterErrorML(Method):
+    name = "filter-error-ml"
+    summary = ("filter-error maximum likelihood: Kalman filter + one sensitivity pass per "
+               "parameter; Gauss–Newton (paper §III)")
+    options = {
+        "steady_state": Option(bool, False, "steady-state filter (DARE) instead of the exact "
+                               "time-varying filter from x̄0, P0"),
+        "sensitivity": Option(str, None, "analytic sensitivity filters or one perturbed filter "
+                              "run per parameter (forward differences); default analytic with "
+                              "steady_state=true, perturbation otherwise",
+                              ("analytic", "perturbation")),
+        "innovation_covariance": Option(str, "riccati", "R̄ from the Riccati equation with the "
+                                        "model's Q, R (exact gradient) or estimated by eq. 13 "
+                                        "and held fixed in the θ step (MMLE3)",
+                                        ("riccati", "estimated")),
+        "estimate_initial_state": Option(bool, False, "each maneuver's x0 as n extra "
+                                         "parameters"),
+    }
+
+    def evaluate(self, problem, theta, options):
+        st = settings(options)
+        setup = _Setup(problem, st)
+        theta = np.asarray(theta, dtype=float)
+        phi = theta
+        if theta.size != setup.size:
+            phi = np.concatenate([theta] + [setup.x0bar] * (len(setup.mans) if st.x0_est
+                                                            else 0))
+        try:
+            nom = filter_pass(problem, setup, phi)
+            g, _ = sensitivities(problem, setup, nom, want_info=False)
+        except _FAIL:
+            return math.inf, None
+        return nom.cost, g[:theta.size]
+
+    def fit(self, problem, options):
+        st = settings(options)
+        setup = _Setup(problem, st)
+        model = problem.model
+        p, tol = setup.p, options["tol"]
+        phi = np.concatenate([model.theta0] + ([setup.x0bar] * len(setup.mans)
+                                               if st.x0_est else []))
+        opts = dict(options)
+        opts["sensitivity"] = "analytic" if st.analytic else "perturbation"
+        lo, hi = problem.bounds()
+
+        def result(nom, g, M, converged, it, trace, message):
+            if M is not None:
+                crb, ok = crb_from_information(M)
+                if not ok:
+                    message += "; information matrix singular: CRB infinite"
+            else:
+                crb = np.full(setup.size, math.inf)
+            x0s = tuple(np.array(x, dtype=float) for x in setup.x0s(nom.phi if nom else phi))
+            est = nom.phi[:p] if nom else phi[:p]
+            return FitResult(method=self.name, names=model.names, estimates=est.copy(),
+                             crb=crb[:p], cost=nom.cost if nom else math.inf,
+                             converged=converged, iterations=it, trace=tuple(trace),
+                             passes=dict(problem.passes),
+                             gradient_passes=sum(len(setup.local(j)) + 1
+                                                 for j in range(len(setup.mans))),
+                             initial_states=x0s, message=message, options=opts)
+
+        try:
+            nom = filter_pass(problem, setup, phi)
+            g, M = sensitivities(problem, setup, nom)
+        except _FAIL as exc:
+            trace = [Iteration(0, math.inf, phi[:p].copy(), np.full(p, np.nan))]
+            return result(None, None, None, False, 0, trace,
+                          f"filter cannot be computed at the start values: {exc}")
+        trace = [Iteration(0, nom.cost, nom.phi[:p].copy(), g[:p].copy())]
+        it, converged = 0, False
+        message = f"reached max_iter = {options['max_iter']}"
+        d = self._step(M, g, nom.phi, lo, hi, p)
+        while it < options["max_iter"]:
+            predicted = _predicted(M, g, d)
+            alpha = min(1.0, problem.max_step(nom.phi[:p], d[:p]))  # d is feasible: ≈ 1
+            trial = None
+            for _ in range(HALVINGS):
+                if not alpha > 0:
+                    break
+                try:
+                    cand = filter_pass(problem, setup, nom.phi + alpha * d)
+                except _FAIL:
+                    cand = None
+                if cand is not None and cand.cost < nom.cost:
+                    trial = cand
+                    break
+                alpha *= 0.5
+            if trial is None:
+                converged = converged_by(nom.cost, nom.cost, tol, predicted=predicted)
+                message = ("no lower cost along the Gauss–Newton step; predicted decrease "
+                           "below the stopping rule" if converged else
+                           "step halving found no lower cost")
+                break
+            try:
+                g_new, M_new = sensitivities(problem, setup, trial)
+            except _FAIL as exc:
+                message = f"sensitivities cannot be computed at the new point: {exc}"
+                break
+            it += 1
+            d_new = self._step(M_new, g_new, trial.phi, lo, hi, p)
+            pred_new = _predicted(M_new, g_new, d_new)
+            trace.append(Iteration(it, trial.cost, trial.phi[:p].copy(), g_new[:p].copy()))
+            done = converged_by(nom.cost, trial.cost, tol, predicted=pred_new)
+            nom, g, M, d = trial, g_new, M_new, d_new
+            if done:
+                converged = True
+                message = ("J unchanged in four significant digits" if tol is None
+                           else f"relative change of J below tol = {tol:g}")
+                break
+        if converged and not np.all(np.isfinite(nom.phi)):
+            converged, message = False, "non-finite estimates"
+        return result(nom, g, M, converged, it, trace, message)
+
+    @staticmethod
+    def _step(M, g, phi, lo, hi, p):
+        """Gauss–Newton direction inside the bounds (active set): a parameter whose step
+        would leave [lower, upper] is moved to its bound and held there, the others are
+        re-solved given that move, until the full step is feasible. θ + αd then stays
+        feasible for every α ∈ [0, 1]."""
+        size = g.size
+        th = phi[:p]
+        fixed = np.zeros(size, bool)
+        dc = np.zeros(size)
+        for _ in range(p + 1):
+            d = _direction(M, g + M @ dc, ~fixed) + dc
+            new = th + d[:p]
+            viol = np.zeros(size, bool)
+            viol[:p] = ~fixed[:p] & ((new < lo) | (new > hi))
+            if not viol.any():
+                return d
+            fixed |= viol
+            dc[:p] = np.where(fixed[:p], np.clip(new, lo, hi) - th, 0.0)
+        return dc
