@@ -118,6 +118,38 @@ def _y_downdate(Phi, Gu, Gw, KBk, Sk, y, u, k, yp, gy, v):
 
 
 @njit(cache=True)
+def _frozen_maps(Phi, Gu, Gw, KB, S, F, FSGu):
+    """F = Φᵀ(I − Γw K_B)ᵀ and F S Γu, the constant maps of the frozen recursion."""
+    n, q, nu = Phi.shape[0], Gw.shape[1], Gu.shape[1]
+    X = np.eye(n)
+    for l in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(q):
+                s += KB[a, l] * Gw[j, a]
+            X[l, j] -= s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for l in range(n):
+                s += Phi[l, i] * X[l, j]
+            F[i, j] = s
+    SGu = np.zeros((n, nu))
+    for i in range(n):
+        for c in range(nu):
+            s = 0.0
+            for j in range(n):
+                s += S[i, j] * Gu[j, c]
+            SGu[i, c] = s
+    for i in range(n):
+        for c in range(nu):
+            s = 0.0
+            for j in range(n):
+                s += F[i, j] * SGu[j, c]
+            FSGu[i, c] = s
+
+
+@njit(cache=True)
 def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc,
                          wB, freeze_tol):
     """Backward information filter of MATH §2 for k = N−1 … 0.
@@ -133,7 +165,7 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
 
     Returns (S_{0|0}, y_{0|0}, exact steps stored); −1 if ``KB`` ran out of room.
     """
-    N, n, q, m = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1]
+    N, n, q, m, nu = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1], u.shape[1]
     S = np.zeros((n, n))
     y = np.zeros(n)
     SG = np.zeros((n, q))
@@ -143,6 +175,8 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
     Sprev = np.zeros((n, n))
     Sfrz = np.zeros((n, n))     # frozen S_{k|k}
     Sfrz_pred = np.zeros((n, n))  # frozen S_{k|k+1}
+    F = np.zeros((n, n))
+    FSGu = np.zeros((n, nu))
     yp = np.zeros(n)
     v = np.zeros(n)
     e = np.zeros(m)
@@ -164,14 +198,21 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
                 S[:, :] = Sfrz
             break
         Phi = Phis[0] if Phis.shape[0] == 1 else Phis[k - 1]
-        if frozen:
+        if frozen:  # w_B = K_w y;  y_{k-1|k} = F y − (F S∞ Γu) u_{k-1}, F = Φᵀ(I − Γw K_B)ᵀ
             slot[k - 1] = -1
             for a in range(q):
                 s = 0.0
                 for j in range(n):
                     s += Kwc[a, j] * y[j]
                 wB[k - 1, a] = s
-            _y_downdate(Phi, Gu, Gw, KBc, Sfrz, y, u, k, yp, gy, v)
+            for i in range(n):
+                s = 0.0
+                for j in range(n):
+                    s += F[i, j] * y[j]
+                for c in range(nu):
+                    s -= FSGu[i, c] * u[k - 1, c]
+                yp[i] = s
+            y[:] = yp
             continue
         if used >= KB.shape[0]:
             return S, y, -1
@@ -224,6 +265,7 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
                     Kwc[a, j] = Gw[j, a]
             if q > 0:
                 cholesky_solve_inplace(C, q, Kwc)
+            _frozen_maps(Phi, Gu, Gw, KBc, Sfrz, F, FSGu)
         _y_downdate(Phi, Gu, Gw, KB[sl], S, y, u, k, yp, gy, v)
         # S_{k-1|k} = Φᵀ (S − SΓw K_B) Φ, symmetrized
         for i in range(n):
@@ -267,44 +309,50 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, slot, KBc, wB
     q = Gw.shape[1]
     m = z.shape[1]
     nu = u.shape[1]
+    tv_phi = Phis.shape[0] > 1
+    tv_h = Hs.shape[0] > 1
     Phi = Phis[0]
     H = Hs[0]
     a = np.zeros(n)
-    nu_k = np.zeros(m)
-    for i in range(n):
-        xs[0, i] = x0[i]
+    e = np.zeros(m)
+    x = x0.copy()
     cost = 0.0
     for k in range(N):
+        if tv_h:
+            H = Hs[k]
+        for i in range(n):
+            xs[k, i] = x[i]
         p = pat[k]
-        H = Hs[0] if Hs.shape[0] == 1 else Hs[k]
-        Phi = Phis[0] if Phis.shape[0] == 1 else Phis[min(k, Phis.shape[0] - 1)]
         if p >= 0:
             for i in range(m):
                 s = z[k, i]
                 for j in range(n):
-                    s -= H[i, j] * xs[k, j]
+                    s -= H[i, j] * x[j]
                 for j in range(nu):
                     s -= D[i, j] * u[k, j]
-                nu_k[i] = s
+                e[i] = s
             for i in range(m):
                 s = 0.0
                 for j in range(m):
-                    s += Rt[p, i, j] * nu_k[j]
+                    s += Rt[p, i, j] * e[j]
                 r[k, i] = s
-                cost += 0.5 * nu_k[i] * s
+                cost += 0.5 * e[i] * s
         else:
             for i in range(m):
                 r[k, i] = 0.0
         if k == N - 1:
             break
-        K = KBc if slot[k] < 0 else KB[slot[k]]
+        if tv_phi:
+            Phi = Phis[k]
         for i in range(n):
             s = 0.0
             for j in range(n):
-                s += Phi[i, j] * xs[k, j]
+                s += Phi[i, j] * x[j]
             for c in range(nu):
                 s += Gu[i, c] * u[k, c]
             a[i] = s
+        sl = slot[k]
+        K = KBc if sl < 0 else KB[sl]
         for b in range(q):
             s = wB[k, b]
             for j in range(n):
@@ -319,18 +367,29 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, slot, KBc, wB
             s = a[i]
             for b in range(q):
                 s += Gw[i, b] * ws[k, b]
-            xs[k + 1, i] = s
+            x[i] = s
+    # λ_k = Φᵀλ_{k+1} − Hᵀ r_k, accumulated row by row (contiguous rows of Φ and H)
+    for i in range(n):
+        a[i] = 0.0
     for k in range(N - 1, -1, -1):
-        H = Hs[0] if Hs.shape[0] == 1 else Hs[k]
-        Phi = Phis[0] if Phis.shape[0] == 1 else Phis[min(k, Phis.shape[0] - 1)]
+        if tv_h:
+            H = Hs[k]
         for i in range(n):
-            s = 0.0
-            if k < N - 1:
-                for j in range(n):
-                    s += Phi[j, i] * lam[k + 1, j]
-            for j in range(m):
-                s -= H[j, i] * r[k, j]
-            lam[k, i] = s
+            x[i] = 0.0
+        if k < N - 1:
+            if tv_phi:
+                Phi = Phis[k]
+            for j in range(n):
+                lj = a[j]
+                for i in range(n):
+                    x[i] += Phi[j, i] * lj
+        for j in range(m):
+            rj = r[k, j]
+            for i in range(n):
+                x[i] -= H[j, i] * rj
+        for i in range(n):
+            a[i] = x[i]
+            lam[k, i] = x[i]
     return cost
 
 
