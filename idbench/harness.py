@@ -321,7 +321,11 @@ def run_bench(args):
     out = Path(args.output)
     if any(rows.values()):
         write_results(out, rows)
-        from .report import write_report
-        write_report(out)
+    if "scaling" in names:
+        from . import perf
+        kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
+        write_csv(out / "scaling.csv", perf.SCALING_COLUMNS, perf.scaling(**kw))
+    from .report import write_report
+    write_report(out)
     print(f"wrote {out}")
     return 0

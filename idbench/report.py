@@ -89,6 +89,41 @@ def _figures(folder, trace, contours):
     return made
 
 
+def _scaling_section(folder, sc):
+    """CPU per gradient vs p and vs N (scaling.csv), with the ML/SI and NL/SI ratios."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    out = ["## Scaling: CPU per gradient on the 12-state BO-105 model", "",
+           "Each method's one cost-and-gradient evaluation (ML: filter + p sensitivity "
+           "filters; SI: one smoothing pass and all gradients; NL: one linearize-and-smooth "
+           "pass of dimension n + p), medians of interleaved repeats.", ""]
+    for ax, (study, xcol) in zip(axes, (("p", "p"), ("N", "N"))):
+        part = sc[sc.study == study]
+        for m, g in part.groupby("method", sort=False):
+            ax.plot(g[xcol], g.seconds, "o-", label=m)
+        ax.set(xscale="log", yscale="log", xlabel=xcol, ylabel="CPU s per gradient",
+               title=f"vs {xcol} (" + (f"N = {part.N.iloc[0]}" if study == "p" else
+                                       f"p = {part.p.iloc[0]}") + ")")
+        ax.legend(fontsize=8)
+        piv = part.pivot_table(index=xcol, columns="method", values="seconds")
+        if "smoothing-id" in piv:
+            rows = []
+            for x, r in piv.iterrows():
+                cells = [x] + [f"{1e3 * r[m]:.2f}" for m in piv.columns]
+                cells += [_fmt(r[m] / r["smoothing-id"], 1) for m in piv.columns
+                          if m != "smoothing-id"]
+                rows.append(cells)
+            head = [xcol] + [f"{m} (ms)" for m in piv.columns] + [
+                f"{SHORT.get(m, m)}/SI" for m in piv.columns if m != "smoothing-id"]
+            out += [_table(head, rows), ""]
+    fig.tight_layout()
+    fig.savefig(folder / "scaling.png", dpi=110)
+    plt.close(fig)
+    return out
+
+
 def _monte_carlo(est):
     """Per scenario, variant, method, parameter: mean and std of θ̂, mean CRB, and the
     coverage P(|θ̂ − θ| ≤ 1.96 CRB) over the seeds."""
@@ -174,6 +209,10 @@ def write_report(folder):
                     for s, v, m, p, n, mean, std, crb, t, cov in mc]
             lines += [_table(["scenario", "variant", "method", "θ", "seeds", "mean θ̂",
                               "std θ̂", "mean CRB", "truth", "std/CRB", "coverage"], rows), ""]
+    scaling = _read(folder, "scaling.csv")
+    if scaling is not None and len(scaling):
+        lines += _scaling_section(folder, scaling)
+        figures.append("scaling.png")
     if figures:
         lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     atomic_write(folder / "REPORT.md", "\n".join(lines))
