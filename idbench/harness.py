@@ -21,7 +21,7 @@ from .data import atomic_write
 from .errors import InputError
 from .method import get_method, registry
 from .problem import Problem
-from .simulate import find_scenario
+from .simulate import find_scenario, simulate_outputs
 
 REFERENCE = Path(__file__).resolve().parent.parent / "reference"
 DEFAULT_SCENARIOS = ("scalar-doublet",)
@@ -53,8 +53,9 @@ def bench_settings(scenario):
     return scenario.doc.get("bench", {})
 
 
-def method_options(scenario, method):
-    opts = bench_settings(scenario).get("options", {}).get(method.name, {})
+def method_options(scenario, method, variant=None):
+    """A method's options from the scenario's [bench.options.METHOD] (variant merged)."""
+    opts = scenario.settings(variant).get("bench", {}).get("options", {}).get(method.name, {})
     return method.parse_options({k: str(v).lower() if isinstance(v, bool) else str(v)
                                  for k, v in opts.items()})
 
@@ -65,7 +66,7 @@ def run_cell(cell):
     method = get_method(cell.method)
     model = scenario.model(cell.variant)
     problem = Problem(model, scenario.simulate(cell.seed))
-    options = method_options(scenario, method)
+    options = method_options(scenario, method, cell.variant)
     start = time.process_time()
     with np.errstate(all="ignore"):
         result = method.fit(problem, options)
@@ -107,7 +108,7 @@ def time_methods(scenario, variant, seed, methods, repeats, batch=None):
     dataset = scenario.simulate(seed)
     theta0 = model.theta0
     insts = {m: get_method(m) for m in methods}
-    opts = {m: method_options(scenario, insts[m]) for m in methods}
+    opts = {m: method_options(scenario, insts[m], variant) for m in methods}
     samples = {(m, k): [] for m in methods for k in ("gradient", "total")}
     results = {}
     with threadpool_limits(limits=1), np.errstate(all="ignore"):
@@ -132,18 +133,32 @@ def time_methods(scenario, variant, seed, methods, repeats, batch=None):
     return stats, results, model
 
 
-def paper_claims():
-    """(measure, method, baseline) → the paper's CPU ratio (reference/paper_claims.csv)."""
+def iteration_cpu(result, gradient_cpu):
+    """CPU of one iteration: the passes the iterations made (all but the finite-difference
+    Hessian passes, kinds ending in "_hessian") in units of one gradient's passes, times
+    the measured CPU of one gradient, per iteration. Setup and Cramér–Rao passes that are
+    not part of the paper's iteration (a Hessian for H_0 or for the CRB) are left out."""
+    used = sum(v for k, v in result.passes.items() if not k.endswith("_hessian"))
+    return gradient_cpu * used / max(result.gradient_passes, 1) / max(result.iterations, 1)
+
+
+def paper_claims(scenario):
+    """(measure, method, baseline[, variant]) → the paper's CPU ratio for a scenario
+    (reference/paper_claims.csv: §III for the scalar example, §V for the BO-105)."""
     out = {}
-    names = {"filter-error-ml": "filter-error-ml", "augmented-smoother": "augmented-smoother"}
     with open(REFERENCE / "paper_claims.csv") as fh:
         for row in csv.DictReader(fh):
             claim = row["claim"]
-            for measure in ("gradient", "total"):
-                prefix = f"{measure}_cpu_ratio smoothing-id/"
-                if claim.startswith(prefix) and "scalar" in claim:
-                    base = claim[len(prefix):].split(" ")[0]
-                    out[(measure, "smoothing-id", names.get(base, base))] = float(row["value"])
+            for measure, tag in (("gradient", "gradient_cpu_ratio"), ("total", "total_cpu_ratio"),
+                                 ("iteration", "per_iteration_cpu_ratio")):
+                prefix = f"{tag} smoothing-id/"
+                if not claim.startswith(prefix):
+                    continue
+                base = claim[len(prefix):].split(" ")[0]
+                if scenario == "scalar-doublet" and "scalar" in claim:
+                    out[(measure, "smoothing-id", base)] = float(row["value"])
+                if scenario == "bo105-3211" and "BO-105" in claim:  # ML without x0
+                    out[(measure, "smoothing-id", base, "x0-fixed")] = float(row["value"])
     return out
 
 
@@ -187,7 +202,7 @@ def contour_rows(scenario, methods):
     rows = []
     for m in methods:
         method = get_method(m)
-        opts = method_options(scenario, method)
+        opts = method_options(scenario, method, variant)
         for v1 in np.linspace(lo1, hi1, int(k1)):
             for v2 in np.linspace(lo2, hi2, int(k2)):
                 theta = model.theta0.copy()
@@ -195,6 +210,51 @@ def contour_rows(scenario, methods):
                 with np.errstate(all="ignore"):
                     J, _ = method.evaluate(Problem(model, dataset), theta, opts)
                 rows.append([scenario.name, variant, m, n1, v1, n2, v2, J])
+    return rows
+
+
+def _continuous_A(model, theta):
+    ev = model.evaluate(theta)
+    if model.time == "continuous":
+        return ev.values["A"]
+    from scipy.linalg import logm
+    return np.real(logm(ev.system.Phi)) / model.dt
+
+
+def modes_rows(scenario, variant, model, fits):
+    """Eigenvalues of A (continuous time) for the truth, the start values and each method's
+    estimate: oscillatory pairs as (ω, ζ), real poles as (−λ, nan). Table 4."""
+    models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
+    rows = []
+    for label, theta in models.items():
+        for lam in np.linalg.eigvals(_continuous_A(model, theta)):
+            if lam.imag > 1e-9:
+                w = abs(lam)
+                rows.append([scenario.name, variant, label, "oscillatory", w, -lam.real / w])
+            elif abs(lam.imag) <= 1e-9:
+                rows.append([scenario.name, variant, label, "real", -lam.real, math.nan])
+    return rows
+
+
+def validation_rows(scenario, variant, model, fits, seed):
+    """Figs. 3–4: on the held-out validation maneuvers, the measured outputs and the
+    responses of the truth, the start model and each identified model, driven by the
+    measured inputs from the trim state (no process noise)."""
+    data = scenario.simulate(seed, which="validation")
+    outputs = scenario.doc.get("bench", {}).get("validation_outputs", list(model.outputs))
+    idx = [model.outputs.index(o) for o in outputs]
+    models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
+    rows = []
+    for man in data.maneuvers:
+        series = {"data": np.where(man.mask, man.z, np.nan)}
+        for label, theta in models.items():
+            s = model.system(theta)
+            series[label] = simulate_outputs(s, man.u, np.zeros(model.n), None)
+        for label, z in series.items():
+            for k in range(man.N):
+                for i, o in zip(idx, outputs):
+                    rows.append([scenario.name, variant, man.name, label, o, k * model.dt,
+                                 z[k, i]])
     return rows
 
 
@@ -210,8 +270,8 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
     rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": contour_rows(scenario, methods)}
-    claims = paper_claims() if name == "scalar-doublet" else {}
+            "contours": contour_rows(scenario, methods), "modes": [], "validation": []}
+    claims = paper_claims(name)
     for variant in scenario.variants:
         stats, results, model = time_methods(scenario, variant, base, methods,
                                              repeats or int(settings.get("repeats", 30)))
@@ -224,14 +284,23 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
             for measure in ("gradient", "total"):
                 med, q25, q75, n = stats[(m, measure)]
                 rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
-        for measure in ("gradient", "total"):
+        per_iter = {m: iteration_cpu(results[m], stats[(m, "gradient")][0]) for m in methods}
+        for measure in ("gradient", "total", "iteration"):
             for base_m in methods:
                 if base_m == "smoothing-id" or "smoothing-id" not in methods:
                     continue
-                ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
+                if measure == "iteration":
+                    ratio = per_iter["smoothing-id"] / per_iter[base_m]
+                else:
+                    ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
+                paper = claims.get((measure, "smoothing-id", base_m, variant),
+                                   claims.get((measure, "smoothing-id", base_m), math.nan))
                 rows["ratios"].append([scenario.name, variant, measure, "smoothing-id",
-                                       base_m, ratio,
-                                       claims.get((measure, "smoothing-id", base_m), math.nan)])
+                                       base_m, ratio, paper])
+        if scenario.doc.get("simulation", {}).get("validation"):
+            fits = {m: results[m].estimates[:model.p] for m in methods}
+            rows["modes"] += modes_rows(scenario, variant, model, fits)
+            rows["validation"] += validation_rows(scenario, variant, model, fits, base)
     cells = [Cell(scenario.name, v, m, base + i) for i in range(1, seeds) for v in
              scenario.variants for m in methods]
     for out in run_cells(cells, jobs, progress):
@@ -278,6 +347,11 @@ def write_results(out, rows):
     write_csv(out / "table1.csv", ["variant", "parameter", "method", "estimate", "crb",
                                    "paper_estimate", "paper_crb"], list(table1_rows(rows)))
     write_trace(out / "trace.csv", rows["trace"])
+    for name, cols in (("modes", ["scenario", "variant", "model", "kind", "value", "zeta"]),
+                       ("validation", ["scenario", "variant", "maneuver", "model", "output",
+                                       "time", "value"])):
+        if rows.get(name):
+            write_csv(out / f"{name}.csv", cols, rows[name])
     if rows.get("contours"):
         write_csv(out / "contours.csv", ["scenario", "variant", "method", "param_x", "x",
                                          "param_y", "y", "cost"], rows["contours"])
@@ -306,7 +380,7 @@ def run_bench(args):
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     special = {"perf", "scaling"}
     rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": []}
+            "contours": [], "modes": [], "validation": []}
     for name in names:
         if name in special:
             continue

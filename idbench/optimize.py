@@ -189,16 +189,17 @@ def max_step(theta, d, lo, hi):
 
 
 def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
-                 scale_h0=True):
+                 scale_h0=True, H0=None):
     """Paper eq. 10 with the rank-two update (B4): θ ← θ − α H ∇J, H_0 = I.
 
     The first iteration is steepest descent, as in the paper. With ``scale_h0`` the identity
     is rescaled by pᵀq/qᵀq before the first update (Nocedal & Wright eq. 6.20), which
     removes the units of θ and J from H; without it H_0 = I exactly (the paper's choice).
     ``evaluate(θ)`` → (J, ∇J) (J = inf where the model cannot be evaluated);
-    ``bounds`` (lo, hi): parameters at a bound that the step would cross are held there
-    (projected direction) and steps stop at the first bound; ``iteration`` builds a trace
-    entry. Stops by :func:`converged_by` on J.
+    ``H0``: a starting inverse Hessian instead of the identity (then the first step is a
+    Newton step, α = 1 first, and no rescaling). ``bounds`` (lo, hi): parameters at a
+    bound that the step would cross are held there (projected direction) and steps stop at
+    the first bound; ``iteration`` builds a trace entry. Stops by :func:`converged_by` on J.
     """
     from .result import Iteration
     iteration = iteration or Iteration
@@ -207,7 +208,8 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
     if not math.isfinite(f) or not np.all(np.isfinite(g)):
         return QuasiNewtonRun(theta, f, g, np.eye(theta.size), [iteration(0, f, theta, g)], 0,
                               False, "cost or gradient not finite at the start values")
-    Hk = np.eye(theta.size)
+    Hk = np.eye(theta.size) if H0 is None else np.array(H0, dtype=float)
+    scale_h0 = scale_h0 and H0 is None
     trace = [iteration(0, f, theta.copy(), g.copy())]
     message = f"reached max_iter = {max_iter}"
     converged = False
@@ -226,7 +228,7 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
                        "projected gradient is zero (parameters held at bounds: "
                        + ", ".join(str(i) for i in np.flatnonzero(~free)) + ")")
             break
-        alpha0 = first_step_length(theta, d) if it == 0 else 1.0
+        alpha0 = first_step_length(theta, d) if it == 0 and H0 is None else 1.0
         ls = wolfe_line_search(evaluate, theta, d, f, g, alpha0=alpha0,
                                max_alpha=max_step(theta, d, lo, hi))
         if ls.alpha == 0.0 and at_rounding_level(f, g, d):
@@ -276,6 +278,22 @@ def hessian_by_differences(gradient, theta, rel_step=1e-5):
         e[j] = h
         Hs[:, j] = (gradient(theta + e) - gradient(theta - e)) / (2 * h)
     return 0.5 * (Hs + Hs.T)
+
+
+def inverse_hessian_guess(hess):
+    """(∇²J + μI)⁻¹ with the smallest μ ≥ 0 (0, then 1e-8·max|diag| ×10 …) that makes it
+    positive definite (Cholesky) — a starting H for the quasi-Newton method."""
+    from scipy.linalg import cho_factor, cho_solve
+    hess = 0.5 * (hess + hess.T)
+    scale = max(float(np.max(np.abs(np.diag(hess)))), 1e-300)
+    mu = 0.0
+    for _ in range(40):
+        try:
+            c = cho_factor(hess + mu * np.eye(hess.shape[0]))
+            return cho_solve(c, np.eye(hess.shape[0]))
+        except np.linalg.LinAlgError:
+            mu = 1e-8 * scale if mu == 0.0 else 10.0 * mu
+    return np.eye(hess.shape[0]) / scale
 
 
 def crb_from_information(M):

@@ -16,6 +16,7 @@ from .data import atomic_write
 
 PAPER_ITERATIONS = {"filter-error-ml": 6, "smoothing-id": 6, "augmented-smoother": 4}
 SHORT = {"smoothing-id": "SI", "filter-error-ml": "ML", "augmented-smoother": "NL"}
+COLORS = {"smoothing-id": "C3", "filter-error-ml": "C0", "augmented-smoother": "C2"}
 
 
 def _read(folder, name):
@@ -60,8 +61,7 @@ def _figures(folder, trace, contours):
                 ax.annotate("", xy=(row[f"theta_{px}"] + d[0], row[f"theta_{py}"] + d[1]),
                             xytext=(row[f"theta_{px}"], row[f"theta_{py}"]),
                             arrowprops=dict(arrowstyle="->", lw=1.6,
-                                            color={"SI": "C3", "ML": "C0", "NL": "C2"}.get(
-                                                SHORT.get(row.method, ""), "k")))
+                                            color=COLORS.get(row.method, "k")))
                 ax.text(row[f"theta_{px}"] + d[0], row[f"theta_{py}"] + d[1],
                         SHORT.get(row.method, row.method), fontsize=8)
             ax.set(title=f"{m} cost", xlabel=px, ylabel=py)
@@ -75,8 +75,8 @@ def _figures(folder, trace, contours):
         sel = scalar[(scalar.variant == scalar.variant.iloc[0])]
         sel = sel[sel.seed == sel.seed.min()]
         for m, grp in sel.groupby("method", sort=False):
-            a1.plot(grp.iteration, grp.cost_normalized, "o-", label=m)
-            a2.plot(grp.iteration, grp.theta_a, "o-", label=m)
+            a1.plot(grp.iteration, grp.cost_normalized, "o-", label=m, color=COLORS.get(m))
+            a2.plot(grp.iteration, grp.theta_a, "o-", label=m, color=COLORS.get(m))
         a1.set(yscale="log", xlabel="iteration", ylabel="J / J(0)",
                title="Fig. 2a — normalized performance measure")
         a2.axhline(0.9, color="grey", lw=0.8, ls="--")
@@ -87,6 +87,125 @@ def _figures(folder, trace, contours):
         plt.close(fig)
         made.append("fig2_convergence.png")
     return made
+
+
+REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+TABLE4 = [("dutch_roll", "oscillatory", 2.5), ("phugoid", "oscillatory", 0.32),
+          ("roll_subsidence", "real", 8.5), ("pitch_subsidence", "real", 4.3),
+          ("pitch_heave", "real", 0.70), ("spiral", "real", 0.028)]
+
+
+def _match_modes(mm):
+    """Table 4's modes among a model's eigenvalues: the nearest oscillatory ω or real pole
+    to each reference value (BO105 reconstruction; the lag poles are far away)."""
+    out = {}
+    for mode, kind, ref in TABLE4:
+        cand = mm[mm.kind == kind]
+        if len(cand):
+            r = cand.iloc[int(np.argmin(np.abs(np.log(cand.value / ref))))]
+            out[mode] = (r.value, r.zeta)
+    return out
+
+
+def _bo105_section(folder, est, modes, validation, ratios, figures):
+    """Tables 2–4 side by side, within-3-CRB fraction over seeds, Figs. 3–4 analogues."""
+    ref = pd.read_csv(REFERENCE / "bo105_derivatives.csv").set_index("derivative")
+    refmodes = pd.read_csv(REFERENCE / "bo105_modes.csv")
+    b = est[est.scenario == "bo105-3211"]
+    variant = b.variant.iloc[0]
+    first = b[(b.variant == variant) & (b.seed == b.seed.min())]
+    out = ["## BO-105 helicopter (paper §V), simulated from the reconstructed model", "",
+           "Truth = the paper's Smoothing column (Tables 2–3); start = the DLR column; four "
+           "3211 maneuvers identified at once. Our estimate ± CRB is from one simulated "
+           "realization, so it is compared with the truth, not with the paper's numbers.", ""]
+    rows = []
+    for par, g in first.groupby("parameter", sort=False):
+        cells = [par]
+        r = ref.loc[par] if par in ref.index else None
+        cells += [_fmt(r.ames, 3) if r is not None else "–", _fmt(r.dlr, 3) if r is not None
+                  else "–", _fmt(r.smoothing, 3) if r is not None else "–",
+                  _fmt(g.truth.iloc[0], 3)]
+        for _, e in g.iterrows():
+            cells.append(f"{e.estimate:.3f} ± {e.crb:.3f}")
+        rows.append(cells)
+    meths = list(dict.fromkeys(first.method))
+    out += [f"### Tables 2–3: derivatives ({variant}, seed {first.seed.min()})", "",
+            _table(["θ", "Ames", "DLR (start)", "paper Smoothing", "truth"] +
+                   [f"{m} ± CRB" for m in meths], rows), ""]
+    within = []
+    for (v, m), g in b.groupby(["variant", "method"], sort=False):
+        ok = np.isfinite(g.crb) & (g.crb > 0)
+        frac = np.mean(np.abs(g.estimate - g.truth)[ok] <= 3 * g.crb[ok])
+        within.append([v, m, g.seed.nunique(), f"{frac:.3f}"])
+    out += ["Fraction of identified parameters within 3 CRB of the truth (goal ≥ 0.90):", "",
+            _table(["variant", "method", "seeds", "within 3 CRB"], within), ""]
+    if modes is not None and len(modes):
+        mv = modes[(modes.scenario == "bo105-3211") & (modes.variant == variant)]
+        labels = list(dict.fromkeys(mv.model))
+        matched = {lab: _match_modes(mv[mv.model == lab]) for lab in labels}
+        rows = []
+        for mode, kind, _ in TABLE4:
+            for what in (("omega_rad_s", "zeta") if kind == "oscillatory" else
+                         ("real_pole_1_s",)):
+                pr = refmodes[(refmodes["mode"] == mode) & (refmodes.kind == what)]
+                cells = [mode, what, _fmt(float(pr.smoothing.iloc[0]), 3) if len(pr) else "–"]
+                for lab in labels:
+                    val = matched[lab].get(mode)
+                    cells.append("–" if val is None else _fmt(val[1] if what == "zeta"
+                                                              else val[0], 3))
+                if "truth" in matched and matched["truth"].get(mode):
+                    t = matched["truth"][mode][1 if what == "zeta" else 0]
+                    for lab in labels:
+                        if lab not in ("truth", "start") and matched[lab].get(mode):
+                            v_ = matched[lab][mode][1 if what == "zeta" else 0]
+                            cells.append(f"{100 * (v_ / t - 1):+.1f} %")
+                rows.append(cells)
+        fitted = [lab for lab in labels if lab not in ("truth", "start")]
+        out += ["### Table 4: modes (continuous-time eigenvalues)", "",
+                _table(["mode", "", "paper Smoothing"] + labels +
+                       [f"{lab} vs truth" for lab in fitted], rows), ""]
+    if validation is not None and len(validation):
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        vv = validation[(validation.scenario == "bo105-3211") & (validation.variant == variant)]
+        mans = list(dict.fromkeys(vv.maneuver))
+        outs = list(dict.fromkeys(vv.output))
+        fig, axes = plt.subplots(len(outs), len(mans), figsize=(3.6 * len(mans), 2.6 * len(outs)),
+                                 squeeze=False, sharex=True)
+        for j, man in enumerate(mans):
+            for i, o in enumerate(outs):
+                ax = axes[i][j]
+                for lab, g in vv[(vv.maneuver == man) & (vv.output == o)].groupby("model",
+                                                                                 sort=False):
+                    style = dict(data=dict(color="0.6", lw=0.8), truth=dict(color="k", lw=1.2),
+                                 start=dict(color="C1", ls=":", lw=1.2)).get(
+                        lab, dict(lw=1.2, color=COLORS.get(lab), ls="--"))
+                    ax.plot(g.time, g.value, label=lab, **style)
+                ax.set(title=f"{man}: {o}" if i == 0 else o, xlabel="t (s)" if i else "")
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(folder / "fig3_4_validation.png", dpi=100)
+        plt.close(fig)
+        figures.append("fig3_4_validation.png")
+        err = []
+        for lab, g in vv[vv.model != "data"].groupby("model", sort=False):
+            d = vv[vv.model == "data"].value.values
+            err.append([lab, _fmt(float(np.sqrt(np.nanmean((g.value.values - d) ** 2))), 4)])
+        out += ["### Validation (Figs. 3–4): doublets on each axis, model driven by the "
+                "measured inputs", "", _table(["model", "RMS error vs data (p, q)"], err), ""]
+    if ratios is not None:
+        rr = ratios[(ratios.scenario == "bo105-3211")]
+        if len(rr):
+            rows = [[r.variant, r.measure, f"SI/{SHORT.get(r.baseline, r.baseline)}",
+                     _fmt(r.ratio, 3), _fmt(r.paper_ratio, 2)] for _, r in rr.iterrows()]
+            out += ["### CPU ratios on the BO-105 (paper: 0.11 per iteration, ML without "
+                    "initial conditions)", "",
+                    "*iteration*: the passes the iterations made (not the finite-difference "
+                    "Hessians for H_0 and the CRB) in units of one measured gradient, per "
+                    "iteration.", "",
+                    _table(["variant", "measure", "ratio", "idbench", "paper"], rows), ""]
+    return out
 
 
 def _scaling_section(folder, sc):
@@ -102,7 +221,7 @@ def _scaling_section(folder, sc):
     for ax, (study, xcol) in zip(axes, (("p", "p"), ("N", "N"))):
         part = sc[sc.study == study]
         for m, g in part.groupby("method", sort=False):
-            ax.plot(g[xcol], g.seconds, "o-", label=m)
+            ax.plot(g[xcol], g.seconds, "o-", label=m, color=COLORS.get(m))
         ax.set(xscale="log", yscale="log", xlabel=xcol, ylabel="CPU s per gradient",
                title=f"vs {xcol} (" + (f"N = {part.N.iloc[0]}" if study == "p" else
                                        f"p = {part.p.iloc[0]}") + ")")
@@ -209,6 +328,9 @@ def write_report(folder):
                     for s, v, m, p, n, mean, std, crb, t, cov in mc]
             lines += [_table(["scenario", "variant", "method", "θ", "seeds", "mean θ̂",
                               "std θ̂", "mean CRB", "truth", "std/CRB", "coverage"], rows), ""]
+    if est is not None and (est.scenario == "bo105-3211").any():
+        lines += _bo105_section(folder, est, _read(folder, "modes.csv"),
+                                _read(folder, "validation.csv"), ratios, figures)
     scaling = _read(folder, "scaling.csv")
     if scaling is not None and len(scaling):
         lines += _scaling_section(folder, scaling)

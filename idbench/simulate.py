@@ -77,13 +77,19 @@ class Scenario:
         return model_from_dict(self.doc, self.path)
 
     def model(self, variant=None):
-        doc = copy.deepcopy(self.doc)
-        overrides = self.doc.get("variants", {}).get(variant, {}) if variant else {}
-        _merge(doc, overrides)
-        return model_from_dict(doc, self.path)
+        return model_from_dict(self.settings(variant), self.path)
 
-    def simulate(self, seed=None):
-        """Dataset simulated from the truth (θ_true, the file's Q and R), seeded."""
+    def settings(self, variant=None):
+        """The scenario document with the variant's overrides merged in."""
+        doc = copy.deepcopy(self.doc)
+        if variant:
+            _merge(doc, self.doc.get("variants", {}).get(variant, {}))
+        return doc
+
+    def simulate(self, seed=None, which="maneuvers"):
+        """Dataset simulated from the truth (θ_true, the file's Q and R), seeded.
+        ``which``: "maneuvers" (identification) or "validation" (held-out records, seeded
+        apart from the identification ones)."""
         sim = self.doc.get("simulation", {})
         seed = int(sim.get("seed", 0) if seed is None else seed)
         truth = self.truth
@@ -91,7 +97,8 @@ class Scenario:
         if theta is None:
             raise InputError(self.path, "parameters", "every parameter needs a 'true' value")
         system = truth.system(theta)
-        mans = sim.get("maneuvers") or [{"name": "maneuver"}]
+        mans = sim.get(which) or ([{"name": "maneuver"}] if which == "maneuvers" else [])
+        stream = 0 if which == "maneuvers" else 1000
         out = []
         for j, spec in enumerate(mans):
             N = int(spec.get("samples", sim.get("samples", 100)))
@@ -99,23 +106,27 @@ class Scenario:
                                               N, self.path) for name in truth.inputs]) \
                 if truth.inputs else np.zeros((N, 0))
             x0 = np.asarray(spec.get("initial_state", sim.get("initial_state", truth.x0)), float)
-            rng = np.random.default_rng(np.random.SeedSequence([seed, j]))
+            rng = np.random.default_rng(np.random.SeedSequence([seed, stream + j]))
             z = simulate_outputs(system, u, x0, rng)
             for k in spec.get("unmeasured", sim.get("unmeasured", [])):
                 z[k, :] = np.nan
             out.append(make_maneuver(u, z, name=spec.get("name", f"maneuver{j + 1}")))
         weights = [float(s.get("weight", 1.0)) for s in mans]
-        return Dataset.of(out, weights)
+        return Dataset.of(out, weights) if out else None
 
 
 def simulate_outputs(system, u, x0, rng):
-    """z_k = H x_k + D u_k + v_k with x_{k+1} = Φx_k + Γu u_k + Γw w_k (MATH §1)."""
+    """z_k = H x_k + D u_k + v_k with x_{k+1} = Φx_k + Γu u_k + Γw w_k (MATH §1);
+    ``rng`` None: the deterministic response (w = v = 0)."""
     N = u.shape[0]
     n, q, m = system.Phi.shape[0], system.Gamma_w.shape[1], system.H.shape[0]
-    Lq = np.linalg.cholesky(system.Q) if q else np.zeros((0, 0))
-    Lr = np.linalg.cholesky(system.R)
-    w = rng.standard_normal((N, q)) @ Lq.T
-    v = rng.standard_normal((N, m)) @ Lr.T
+    if rng is None:
+        w, v = np.zeros((N, q)), np.zeros((N, m))
+    else:
+        Lq = np.linalg.cholesky(system.Q) if q else np.zeros((0, 0))
+        Lr = np.linalg.cholesky(system.R)
+        w = rng.standard_normal((N, q)) @ Lq.T
+        v = rng.standard_normal((N, m)) @ Lr.T
     x = np.array(x0, dtype=float).reshape(n)
     z = np.empty((N, m))
     for k in range(N):

@@ -7,12 +7,13 @@ by the rank-two (BFGS) quasi-Newton method from H_0 = I (eq. 10, App. B).
 import numpy as np
 
 from idbench.method import Method, Option
-from idbench.optimize import crb_from_information, hessian_by_differences, quasi_newton
+from idbench.optimize import (crb_from_information, hessian_by_differences,
+                              inverse_hessian_guess, quasi_newton)
 from idbench.result import FitResult
 from idbench.smoother import gradient_matrices, smooth
 
 
-def cost_and_gradient(problem, theta, steady=False, keep=None):
+def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     """J_T(θ) = prior + Σ_j α_j J*_j and its gradient (eqs. 7, 37, 40): one smoothing pass
     per maneuver; the α-weighted G matrices are summed first, so a continuous-time model
     needs one Fréchet-adjoint call for all maneuvers and parameters."""
@@ -24,7 +25,7 @@ def cost_and_gradient(problem, theta, steady=False, keep=None):
         for man, alpha in zip(problem.dataset.maneuvers, problem.dataset.weights):
             sm = smooth(system, man, problem.x0bar, problem.P0inv, steady=steady,
                         x0_known=problem.x0_known)
-            problem.passes["smoother"] += 1
+            problem.passes[kind] += 1
             if keep is not None:
                 keep.append(sm.x[0])
             G = gradient_matrices(sm, man.u)
@@ -47,6 +48,11 @@ class SmoothingIdentification(Method):
         "crb": Option(str, "bfgs", "Cramér–Rao bound from the final BFGS matrix (paper eq. 36) "
                       "or from the Hessian by central differences of the exact gradient",
                       ("bfgs", "hessian")),
+        "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
+                                  "(the paper) or the inverse of the Hessian by central "
+                                  "differences of the exact gradient at the start (2p passes; "
+                                  "far fewer iterations when p is large)",
+                                  ("identity", "differences")),
     }
 
     def evaluate(self, problem, theta, options):
@@ -64,8 +70,12 @@ class SmoothingIdentification(Method):
             last[theta.tobytes()] = x0s
             return out
 
+        H0 = None
+        if options["initial_hessian"] == "differences":
+            H0 = inverse_hessian_guess(hessian_by_differences(
+                lambda th: _gradient_or_nan(problem, th, steady), problem.model.theta0))
         run = quasi_newton(evaluate, problem.model.theta0, options["max_iter"], options["tol"],
-                           bounds=problem.bounds())
+                           bounds=problem.bounds(), H0=H0)
         x0s = last.get(run.theta.tobytes())
         if x0s is None:
             x0s = []
@@ -88,5 +98,6 @@ class SmoothingIdentification(Method):
 
 
 def _gradient_or_nan(problem, theta, steady):
-    _, g = cost_and_gradient(problem, theta, steady)
+    """The gradient for a finite-difference Hessian (passes counted as smoother_hessian)."""
+    _, g = cost_and_gradient(problem, theta, steady, kind="smoother_hessian")
     return g if g is not None else np.full(theta.size, np.nan)
