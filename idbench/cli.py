@@ -39,7 +39,8 @@ def build_parser():
     p = sub.add_parser("bench", help="run benchmark scenarios into a results folder")
     p.add_argument("scenarios", nargs="*")
     p.add_argument("--methods")
-    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--seeds", type=int, default=None,
+                   help="noise realizations per scenario (default: the scenario's bench.seeds, 1)")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--output", default="results")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")

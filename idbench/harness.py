@@ -82,13 +82,19 @@ def rows_for(cell, scenario, model, result, cpu_total, cpu_gradient=math.nan):
     est = [key + [n, e, c, t] for n, e, c, t in
            zip(model.names, result.estimates, result.crb,
                truth if truth is not None else [math.nan] * model.p)]
+    x0_truth = [np.asarray(s.get("initial_state", scenario.doc.get("simulation", {}).get(
+        "initial_state", [math.nan] * model.n)), float)
+        for s in scenario.doc.get("simulation", {}).get("maneuvers", [{}])]
+    x0 = [key + [j, model.states[i], float(x[i]),
+                 float(x0_truth[j][i]) if j < len(x0_truth) else math.nan]
+          for j, x in enumerate(result.initial_states) for i in range(model.n)]
     c0 = result.trace[0].cost if result.trace else math.nan
     trace = [dict(zip(TRACE_COLUMNS, key + [it.iteration, it.cost,
                                             it.cost / c0 if c0 else math.nan]))
              | {f"theta_{n}": v for n, v in zip(model.names, it.theta)}
              | {f"grad_{n}": v for n, v in zip(model.names, it.gradient)}
              for it in result.trace]
-    return {"runs": [run], "estimates": est, "trace": trace}
+    return {"runs": [run], "estimates": est, "trace": trace, "initial_states": x0}
 
 
 def _cpu(func, args, batch=1):
@@ -267,10 +273,12 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
     """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds."""
     scenario = find_scenario(name)
     settings = bench_settings(scenario)
+    seeds = seeds or int(settings.get("seeds", 1))
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
     rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": contour_rows(scenario, methods), "modes": [], "validation": []}
+            "contours": contour_rows(scenario, methods), "modes": [], "validation": [],
+            "initial_states": []}
     claims = paper_claims(name)
     for variant in scenario.variants:
         stats, results, model = time_methods(scenario, variant, base, methods,
@@ -348,6 +356,8 @@ def write_results(out, rows):
                                    "paper_estimate", "paper_crb"], list(table1_rows(rows)))
     write_trace(out / "trace.csv", rows["trace"])
     for name, cols in (("modes", ["scenario", "variant", "model", "kind", "value", "zeta"]),
+                       ("initial_states", ["scenario", "variant", "method", "seed", "maneuver",
+                                           "state", "estimate", "truth"]),
                        ("validation", ["scenario", "variant", "maneuver", "model", "output",
                                        "time", "value"])):
         if rows.get(name):
@@ -370,7 +380,7 @@ def write_trace(path, trace_rows):
 
 def run_bench(args):
     """``idbench bench``: the scenarios given (default: the paper's) into ``args.output``."""
-    if args.seeds < 1:
+    if args.seeds is not None and args.seeds < 1:
         raise InputError("option", "--seeds", "must be ≥ 1")
     if args.jobs < 1:
         raise InputError("option", "--jobs", "must be ≥ 1")
@@ -380,7 +390,7 @@ def run_bench(args):
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     special = {"perf", "scaling"}
     rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": [], "modes": [], "validation": []}
+            "contours": [], "modes": [], "validation": [], "initial_states": []}
     for name in names:
         if name in special:
             continue

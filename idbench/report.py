@@ -208,6 +208,32 @@ def _bo105_section(folder, est, modes, validation, ratios, figures):
     return out
 
 
+def _multi_section(x0, runs):
+    """Paper §IV: each maneuver's initial state, recovered by the smoother (no extra
+    parameters) or as extra parameters (filter-error ML)."""
+    first = x0[x0.seed == x0.seed.min()]
+    rows = []
+    for (man, state), g in first.groupby(["maneuver", "state"], sort=False):
+        rows.append([int(man), state, _fmt(g.truth.iloc[0], 3)] +
+                    [_fmt(v, 3) for v in g.estimate])
+    meths = list(dict.fromkeys(first.method))
+    out = ["## Several maneuvers with unknown initial states (paper §IV, scenario scalar-multi)",
+           "", "Three maneuvers, each from its own unknown x0 (diffuse prior). Smoothing "
+           "identification estimates every x0 inside its smoothing pass; filter-error ML "
+           "carries them as extra parameters (one more sensitivity pass each).", "",
+           _table(["maneuver", "state", "truth"] + meths, rows), ""]
+    if runs is not None:
+        r = runs[runs.scenario == "scalar-multi"]
+        r = r[r.seed == r.seed.min()]
+        out += [_table(["method", "passes per gradient", "iterations", "converged"],
+                       [[x.method, int(x.gradient_passes), int(x.iterations),
+                         "yes" if x.converged else "no"] for _, x in r.iterrows()]), ""]
+    errs = x0.assign(err=(x0.estimate - x0.truth).abs()).groupby("method").err.mean()
+    out += ["Mean |x̂0 − x0| over all seeds and maneuvers: " + ", ".join(
+        f"{m} {v:.3f}" for m, v in errs.items()), ""]
+    return out
+
+
 def _scaling_section(folder, sc):
     """CPU per gradient vs p and vs N (scaling.csv), with the ML/SI and NL/SI ratios."""
     import matplotlib
@@ -331,6 +357,9 @@ def write_report(folder):
     if est is not None and (est.scenario == "bo105-3211").any():
         lines += _bo105_section(folder, est, _read(folder, "modes.csv"),
                                 _read(folder, "validation.csv"), ratios, figures)
+    x0 = _read(folder, "initial_states.csv")
+    if x0 is not None and (x0.scenario == "scalar-multi").any():
+        lines += _multi_section(x0[x0.scenario == "scalar-multi"], runs)
     scaling = _read(folder, "scaling.csv")
     if scaling is not None and len(scaling):
         lines += _scaling_section(folder, scaling)
