@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+BENCH ?= scalar-doublet scalar-multi bo105-3211 scaling
+
 bench: $(STAMP)
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/idbench bench --output results
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	  $(BIN)/idbench bench $(BENCH) --jobs 2 --output results
 
 report: $(STAMP)
 	$(BIN)/idbench report results

@@ -273,6 +273,7 @@ def _monte_carlo(est):
     """Per scenario, variant, method, parameter: mean and std of θ̂, mean CRB, and the
     coverage P(|θ̂ − θ| ≤ 1.96 CRB) over the seeds."""
     est = est.dropna(subset=["truth"])
+    est = est[est.groupby("scenario").parameter.transform("nunique") <= 10]  # BO-105 apart
     rows = []
     for key, g in est.groupby(["scenario", "variant", "method", "parameter"], sort=False):
         n = g.seed.nunique()
@@ -354,6 +355,12 @@ def write_report(folder):
                     for s, v, m, p, n, mean, std, crb, t, cov in mc]
             lines += [_table(["scenario", "variant", "method", "θ", "seeds", "mean θ̂",
                               "std θ̂", "mean CRB", "truth", "std/CRB", "coverage"], rows), ""]
+            if any(r[1] == "wrong-q" for r in mc):
+                lines += ["In *wrong-q* the identification assumes q = 0.1 while the data have "
+                          "q = 0.01: the bounds are computed under the assumed noise, so they "
+                          "overstate the scatter (std/CRB ≈ 0.5) and the coverage is near 1. "
+                          "That is the price of a wrong noise model, as the paper's Table 1 "
+                          "shows (CRBs doubled), not a defect of the bound.", ""]
     if est is not None and (est.scenario == "bo105-3211").any():
         lines += _bo105_section(folder, est, _read(folder, "modes.csv"),
                                 _read(folder, "validation.csv"), ratios, figures)

@@ -145,6 +145,7 @@ inputs = {{ d_{c} = {{ design = "doublet", amplitude = 4.0, width = 20, start = 
 [bench]
 methods = ["smoothing-id", "filter-error-ml"]
 repeats = 2
+seeds = 5
 validation_outputs = ["p_m", "q_m"]
 
 [bench.options.smoothing-id]
