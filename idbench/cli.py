@@ -44,6 +44,8 @@ def build_parser():
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--output", default="results")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse what an interrupted run of the same command finished")
 
     p = sub.add_parser("report", help="figures and REPORT.md from a results folder")
     p.add_argument("dir")

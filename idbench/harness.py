@@ -269,66 +269,137 @@ def available(methods):
     return [m for m in methods if m in reg and reg[m].cls is not None]
 
 
-def run_scenario(name, methods, seeds, jobs, repeats, progress=True):
-    """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds."""
+def timed_variant(scenario, variant, methods, seed, repeats, claims):
+    """Rows of the timed first seed of one variant: every method fitted on identical data,
+    CPU measured side by side, ratios against the paper, modes and validation responses."""
+    rows = {k: [] for k in ROW_KINDS}
+    stats, results, model = time_methods(scenario, variant, seed, methods, repeats)
+    for m in methods:
+        out = rows_for(Cell(scenario.name, variant, m, seed), scenario, model, results[m],
+                       stats[(m, "total")][0], stats[(m, "gradient")][0])
+        for k, v in out.items():
+            rows[k] += v
+        for measure in ("gradient", "total"):
+            med, q25, q75, n = stats[(m, measure)]
+            rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
+    per_iter = {m: iteration_cpu(results[m], stats[(m, "gradient")][0]) for m in methods}
+    for measure in ("gradient", "total", "iteration"):
+        for base_m in methods:
+            if base_m == "smoothing-id" or "smoothing-id" not in methods:
+                continue
+            if measure == "iteration":
+                ratio = per_iter["smoothing-id"] / per_iter[base_m]
+            else:
+                ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
+            paper = claims.get((measure, "smoothing-id", base_m, variant),
+                               claims.get((measure, "smoothing-id", base_m), math.nan))
+            rows["ratios"].append([scenario.name, variant, measure, "smoothing-id", base_m,
+                                   ratio, paper])
+    if scenario.doc.get("simulation", {}).get("validation"):
+        fits = {m: results[m].estimates[:model.p] for m in methods}
+        rows["modes"] += modes_rows(scenario, variant, model, fits)
+        rows["validation"] += validation_rows(scenario, variant, model, fits, seed)
+    return rows
+
+
+def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None):
+    """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds.
+    With a ``store``, finished pieces are kept on disk and reused (``--resume``)."""
     scenario = find_scenario(name)
     settings = bench_settings(scenario)
     seeds = seeds or int(settings.get("seeds", 1))
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
-    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": contour_rows(scenario, methods), "modes": [], "validation": [],
-            "initial_states": []}
+    store = store or Store(None)
+    rows = {k: [] for k in ROW_KINDS}
+    rows["contours"] = store.cached(("contours", name, tuple(methods)),
+                                    lambda: contour_rows(scenario, methods))
     claims = paper_claims(name)
+    repeats = repeats or int(settings.get("repeats", 30))
     for variant in scenario.variants:
-        stats, results, model = time_methods(scenario, variant, base, methods,
-                                             repeats or int(settings.get("repeats", 30)))
-        for m in methods:
-            cell = Cell(scenario.name, variant, m, base)
-            out = rows_for(cell, scenario, model, results[m], stats[(m, "total")][0],
-                           stats[(m, "gradient")][0])
-            for k, v in out.items():
-                rows[k] += v
-            for measure in ("gradient", "total"):
-                med, q25, q75, n = stats[(m, measure)]
-                rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
-        per_iter = {m: iteration_cpu(results[m], stats[(m, "gradient")][0]) for m in methods}
-        for measure in ("gradient", "total", "iteration"):
-            for base_m in methods:
-                if base_m == "smoothing-id" or "smoothing-id" not in methods:
-                    continue
-                if measure == "iteration":
-                    ratio = per_iter["smoothing-id"] / per_iter[base_m]
-                else:
-                    ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
-                paper = claims.get((measure, "smoothing-id", base_m, variant),
-                                   claims.get((measure, "smoothing-id", base_m), math.nan))
-                rows["ratios"].append([scenario.name, variant, measure, "smoothing-id",
-                                       base_m, ratio, paper])
-        if scenario.doc.get("simulation", {}).get("validation"):
-            fits = {m: results[m].estimates[:model.p] for m in methods}
-            rows["modes"] += modes_rows(scenario, variant, model, fits)
-            rows["validation"] += validation_rows(scenario, variant, model, fits, base)
+        part = store.cached(("timed", name, variant, tuple(methods), base, repeats),
+                            lambda v=variant: timed_variant(scenario, v, methods, base,
+                                                            repeats, claims))
+        for k, v in part.items():
+            rows[k] += v
     cells = [Cell(scenario.name, v, m, base + i) for i in range(1, seeds) for v in
              scenario.variants for m in methods]
-    for out in run_cells(cells, jobs, progress):
+    for out in run_cells(cells, jobs, progress, store):
         for k, v in out.items():
             rows[k] += v
     return rows
 
 
-def run_cells(cells, jobs, progress=True):
-    """Fit cells serially or with joblib; the same rows whatever ``jobs`` is."""
-    if not cells:
-        return []
-    from tqdm import tqdm
-    bar = dict(total=len(cells), disable=not progress or len(cells) < 20, desc="fits",
-               mininterval=2.0)
-    if jobs == 1:
-        return [run_cell(c) for c in tqdm(cells, **bar)]
-    from joblib import Parallel, delayed
-    return list(tqdm(Parallel(n_jobs=jobs, return_as="generator", batch_size=8)(
-        delayed(run_cell)(c) for c in cells), **bar))
+ROW_KINDS = ("runs", "estimates", "trace", "ratios", "timing", "contours", "modes",
+             "validation", "initial_states")
+
+
+class Store:
+    """Finished pieces of a campaign, one JSON file each under DIR/.partial/ (written
+    atomically), so that an interrupted ``idbench bench`` resumes where it stopped. A
+    ``None`` folder keeps nothing."""
+
+    def __init__(self, folder):
+        self.folder = Path(folder) if folder else None
+
+    def _path(self, key):
+        import hashlib
+        digest = hashlib.sha1(repr(key).encode()).hexdigest()[:20]
+        return self.folder / f"{digest}.json"
+
+    def get(self, key):
+        if self.folder is None:
+            return None
+        path = self._path(key)
+        if not path.exists():
+            return None
+        import json
+        return json.loads(path.read_text())
+
+    def put(self, key, value):
+        if self.folder is not None:
+            import json
+            atomic_write(self._path(key), json.dumps(value, default=_json_default))
+        return value
+
+    def cached(self, key, compute):
+        got = self.get(key)
+        return got if got is not None else self.put(key, compute())
+
+    def clear(self):
+        if self.folder is not None and self.folder.exists():
+            import shutil
+            shutil.rmtree(self.folder)
+
+
+def _json_default(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.bool_):
+        return bool(v)
+    raise TypeError(type(v).__name__)
+
+
+def run_cells(cells, jobs, progress=True, store=None):
+    """Fit cells serially or with joblib; the same rows whatever ``jobs`` is. Cells found in
+    the ``store`` are not fitted again; each fitted cell is stored as it finishes."""
+    store = store or Store(None)
+    key = lambda c: ("cell", c.scenario, c.variant, c.method, c.seed)
+    done = {c: store.get(key(c)) for c in cells}
+    todo = [c for c in cells if done[c] is None]
+    if todo:
+        from tqdm import tqdm
+        bar = dict(total=len(todo), disable=not progress or len(todo) < 20, desc="fits",
+                   mininterval=2.0)
+        if jobs == 1:
+            results = (run_cell(c) for c in todo)
+        else:
+            from joblib import Parallel, delayed
+            results = Parallel(n_jobs=jobs, return_as="generator", batch_size=8)(
+                delayed(run_cell)(c) for c in todo)
+        for c, out in zip(todo, tqdm(results, **bar)):
+            done[c] = store.put(key(c), out)
+    return [done[c] for c in cells]
 
 
 def table1_rows(rows):
@@ -379,7 +450,11 @@ def write_trace(path, trace_rows):
 
 
 def run_bench(args):
-    """``idbench bench``: the scenarios given (default: the paper's) into ``args.output``."""
+    """``idbench bench``: the scenarios given (default: the paper's) into ``args.output``.
+
+    Results are written only when the campaign is complete (each file atomically); with
+    ``--resume`` the pieces finished before an interruption (SIGINT, SIGTERM) are reused.
+    """
     if args.seeds is not None and args.seeds < 1:
         raise InputError("option", "--seeds", "must be ≥ 1")
     if args.jobs < 1:
@@ -389,27 +464,38 @@ def run_bench(args):
         get_method(m)
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     special = {"perf", "scaling"}
-    rows = {"runs": [], "estimates": [], "trace": [], "ratios": [], "timing": [],
-            "contours": [], "modes": [], "validation": [], "initial_states": []}
     for name in names:
-        if name in special:
-            continue
-        find_scenario(name)
-    for name in names:
-        if name in special:
-            continue
-        part = run_scenario(name, methods, args.seeds, args.jobs,
-                            repeats=5 if args.quick else None)
-        for k, v in part.items():
-            rows[k] += v
+        if name not in special:
+            find_scenario(name)
     out = Path(args.output)
-    if any(rows.values()):
-        write_results(out, rows)
-    if "scaling" in names:
-        from . import perf
-        kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
-        write_csv(out / "scaling.csv", perf.SCALING_COLUMNS, perf.scaling(**kw))
+    store = Store(out / ".partial")
+    if not getattr(args, "resume", False):
+        store.clear()
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        rows = {k: [] for k in ROW_KINDS}
+        for name in names:
+            if name in special:
+                continue
+            part = run_scenario(name, methods, args.seeds, args.jobs,
+                                repeats=5 if args.quick else None, store=store)
+            for k, v in part.items():
+                rows[k] += v
+        if any(rows.values()):
+            write_results(out, rows)
+        if "scaling" in names:
+            from . import perf
+            kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
+            scaling = store.cached(("scaling", args.quick), lambda: perf.scaling(**kw))
+            write_csv(out / "scaling.csv", perf.SCALING_COLUMNS, scaling)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     from .report import write_report
     write_report(out)
+    store.clear()
     print(f"wrote {out}")
     return 0

@@ -41,6 +41,12 @@ class FitResult:
         if self.converged and not np.all(np.isfinite(self.estimates)):
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "non-finite estimates; " + self.message)
+        away = runaway(self.trace, self.names)
+        if away:
+            object.__setattr__(self, "converged", False)
+            object.__setattr__(self, "message", "no minimum: parameters run away ("
+                               + ", ".join(away) + "); " + self.message)
+
 
     def to_json(self):
         """The JSON object of CONTRACT §3 (non-finite numbers become null)."""
@@ -58,3 +64,18 @@ class FitResult:
             "passes": {k: int(v) for k, v in self.passes.items()},
             "message": self.message,
         }
+
+
+RUNAWAY = 1e3
+
+
+def runaway(trace, names):
+    """Parameters that grew by more than RUNAWAY times their start scale (max(|θ₀|, 1)) or
+    shrank below 1/RUNAWAY of a nonzero start: the mark of a cost with no minimum (e.g. an
+    input gain and an output gain free together)."""
+    if len(trace) < 2:
+        return []
+    t0, t1 = np.abs(trace[0].theta), np.abs(trace[-1].theta)
+    grew = t1 > RUNAWAY * np.maximum(t0, 1.0)
+    shrank = (t0 > 0) & (t1 < t0 / RUNAWAY)
+    return [n for n, bad in zip(names, grew | shrank) if bad]
