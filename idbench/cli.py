@@ -44,6 +44,9 @@ def build_parser():
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--output", default="results")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
+    p.add_argument("--dask", metavar="ADDRESS",
+                   help="fit the Monte Carlo cells on a dask.distributed scheduler at ADDRESS "
+                        "('local': start a LocalCluster of --jobs worker processes)")
     p.add_argument("--resume", action="store_true",
                    help="reuse what an interrupted run of the same command finished")
 

@@ -302,7 +302,7 @@ def timed_variant(scenario, variant, methods, seed, repeats, claims):
     return rows
 
 
-def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None):
+def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None, dask=None):
     """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds.
     With a ``store``, finished pieces are kept on disk and reused (``--resume``)."""
     scenario = find_scenario(name)
@@ -324,10 +324,39 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None)
             rows[k] += v
     cells = [Cell(scenario.name, v, m, base + i) for i in range(1, seeds) for v in
              scenario.variants for m in methods]
-    for out in run_cells(cells, jobs, progress, store):
+    for out in run_cells(cells, jobs, progress, store, dask):
         for k, v in out.items():
             rows[k] += v
     return rows
+
+
+def _dask_results(cells, address, jobs):
+    """Results of ``run_cell`` over the cells, in order, computed by dask workers. The
+    workers import idbench (installed at the same path, so that methods/ and scenarios/
+    are found) and run one cell per task."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("option", "--dask", "needs the optional dependencies "
+                         "dask and distributed (pip install 'idbench[dask]')") from None
+    cluster = None
+    if address == "local":
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(address, timeout=10)
+        except (OSError, TimeoutError) as exc:
+            raise InputError("option", "--dask", f"no scheduler at {address}: {exc}") from None
+    try:
+        futures = client.map(run_cell, cells, pure=False)
+        for fut in futures:
+            yield fut.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 ROW_KINDS = ("runs", "estimates", "trace", "ratios", "timing", "contours", "modes",
@@ -380,9 +409,11 @@ def _json_default(v):
     raise TypeError(type(v).__name__)
 
 
-def run_cells(cells, jobs, progress=True, store=None):
-    """Fit cells serially or with joblib; the same rows whatever ``jobs`` is. Cells found in
-    the ``store`` are not fitted again; each fitted cell is stored as it finishes."""
+def run_cells(cells, jobs, progress=True, store=None, dask=None):
+    """Fit cells serially, with joblib (``jobs``) or on a dask.distributed cluster (``dask``:
+    a scheduler address, or "local" for a LocalCluster of ``jobs`` worker processes); the
+    same rows whatever the backend. Cells found in the ``store`` are not fitted again; each
+    fitted cell is stored as it finishes."""
     store = store or Store(None)
     key = lambda c: ("cell", c.scenario, c.variant, c.method, c.seed)
     done = {c: store.get(key(c)) for c in cells}
@@ -391,7 +422,9 @@ def run_cells(cells, jobs, progress=True, store=None):
         from tqdm import tqdm
         bar = dict(total=len(todo), disable=not progress or len(todo) < 20, desc="fits",
                    mininterval=2.0)
-        if jobs == 1:
+        if dask:
+            results = _dask_results(todo, dask, jobs)
+        elif jobs == 1:
             results = (run_cell(c) for c in todo)
         else:
             from joblib import Parallel, delayed
@@ -482,7 +515,8 @@ def run_bench(args):
             if name in special:
                 continue
             part = run_scenario(name, methods, args.seeds, args.jobs,
-                                repeats=5 if args.quick else None, store=store)
+                                repeats=5 if args.quick else None, store=store,
+                                dask=getattr(args, "dask", None))
             for k, v in part.items():
                 rows[k] += v
         if any(rows.values()):

@@ -118,3 +118,15 @@ def test_monte_carlo_results_do_not_depend_on_jobs(tmp_path):
     serial = run_cells(cells, jobs=1, progress=False)
     parallel = run_cells(cells, jobs=2, progress=False)
     assert [r["estimates"] for r in serial] == [r["estimates"] for r in parallel]
+
+
+def test_dask_local_cluster_gives_the_serial_results():
+    """A real LocalCluster with two worker processes fits the cells; identical rows."""
+    pytest.importorskip("distributed")
+    from idbench.harness import Cell, run_cells
+    cells = [Cell("scalar-doublet", v, m, s) for s in (5, 6) for v in ("correct-q", "wrong-q")
+             for m in ("smoothing-id", "augmented-smoother")]
+    serial = run_cells(cells, jobs=1, progress=False)
+    on_dask = run_cells(cells, jobs=2, progress=False, dask="local")
+    assert [r["estimates"] for r in serial] == [r["estimates"] for r in on_dask]
+    assert [r["trace"] for r in serial] == [r["trace"] for r in on_dask]
