@@ -1,0 +1,208 @@
+"""The plug-in contract (docs/plugins.md): one test over every discovered, available method,
+and discovery itself (methods/*.py by path, IDBENCH_METHODS folders, entry points of the
+group idbench.methods, template_/_ files skipped, unavailable methods)."""
+import importlib.util
+import math
+import os
+import sys
+import textwrap
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import idbench.method as idm
+from idbench.cli import main
+from idbench.errors import InputError
+from idbench.method import Method, get_method, registry
+from idbench.problem import Problem
+from idbench.result import FitResult
+from idbench.simulate import find_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+AVAILABLE = sorted(name for name, entry in registry().items() if entry.cls is not None)
+
+
+@pytest.fixture(autouse=True)
+def one_blas_thread():
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=1):
+        yield
+
+
+def scalar_problem():
+    sc = find_scenario("scalar-doublet")
+    return Problem(sc.model("correct-q"), sc.simulate(1))
+
+
+def check_contract(method, name):
+    """The FitResult and evaluate() requirements of docs/plugins.md §1 on the scalar case."""
+    options = method.parse_options({})
+    problem = scalar_problem()
+    model = problem.model
+    res = method.fit(problem, options)
+    assert isinstance(res, FitResult)
+    assert res.method == name and tuple(res.names) == model.names
+    assert res.estimates.shape == (model.p,) and np.all(np.isfinite(res.estimates))
+    assert res.crb.shape == (model.p,) and np.all(np.isfinite(res.crb)) and np.all(res.crb > 0)
+    assert math.isfinite(res.cost)
+    assert res.trace and res.trace[0].iteration == 0
+    np.testing.assert_array_equal(res.trace[0].theta, model.theta0)
+    assert [it.iteration for it in res.trace] == list(range(len(res.trace)))
+    assert res.passes and sum(res.passes.values()) > 0
+    assert res.passes == dict(problem.passes)
+    assert isinstance(res.gradient_passes, int) and res.gradient_passes >= 1
+    # a sanity bound, not a statistical test: (a, h) = (0.9, 0.5) within 0.1
+    assert np.all(np.abs(res.estimates - [0.9, 0.5]) < 0.1)
+    fresh = scalar_problem()
+    J, g = method.evaluate(fresh, model.theta0, options)
+    assert math.isfinite(J)
+    assert np.shape(g) == (model.p,) and np.all(np.isfinite(g))
+    assert sum(fresh.passes.values()) > 0           # evaluate counts its passes too
+    return res
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_every_available_method_meets_the_contract_on_the_scalar_scenario(name):
+    method = get_method(name)
+    try:
+        check_contract(method, name)
+    except InputError as exc:   # the only allowed way out: the model does not fit the method
+        pytest.skip(f"{name} does not apply to the scalar scenario: {exc.line()}")
+
+
+def test_the_expected_methods_are_discovered():
+    for name in ("smoothing-id", "augmented-smoother", "output-error", "equation-error", "em"):
+        assert name in AVAILABLE
+    for name in ("output-error", "equation-error", "em"):
+        assert registry()[name].origin.endswith(".py")
+
+
+# -- discovery ---------------------------------------------------------------------------------
+
+@pytest.fixture
+def fresh_registry():
+    """Discovery from scratch; afterwards the registry and the loaded plug-in modules are
+    put back, so that other tests see the same classes as before."""
+    saved = idm._REGISTRY
+    mods = {k: v for k, v in sys.modules.items() if k.startswith("_idbench_plugin_")}
+    idm._REGISTRY = None
+    yield
+    idm._REGISTRY = saved
+    for k in [k for k in sys.modules if k.startswith("_idbench_plugin_")]:
+        del sys.modules[k]
+    sys.modules.update(mods)
+
+
+PLUGIN = '''
+import numpy as np
+from idbench.method import Method
+from idbench.result import FitResult, Iteration
+
+
+class PluginMethod(Method):
+    name = "{name}"
+    summary = "a test plug-in"
+    requires = {requires!r}
+
+    def evaluate(self, problem, theta, options):
+        problem.passes["none"] += 1
+        return problem.prior_term(np.asarray(theta, dtype=float))
+
+    def fit(self, problem, options):
+        th = problem.model.theta0
+        J, g = self.evaluate(problem, th, options)
+        return FitResult(self.name, problem.model.names, th, np.full(th.size, np.inf), J,
+                         True, 0, (Iteration(0, J, th, g),), dict(problem.passes), 1)
+'''
+
+
+def write_plugin(folder, stem, name, requires=()):
+    path = Path(folder) / f"{stem}.py"
+    path.write_text(textwrap.dedent(PLUGIN.format(name=name, requires=tuple(requires))))
+    return path
+
+
+def test_template_is_skipped_by_discovery_but_is_a_working_method(fresh_registry):
+    path = ROOT / "methods" / "template_method.py"
+    assert path.exists()
+    found = registry()
+    assert not any(e.origin.endswith("template_method.py") for e in found.values())
+    spec = importlib.util.spec_from_file_location("_template_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)          # valid Python, importable on its own
+    classes = [c for c in vars(module).values()
+               if isinstance(c, type) and issubclass(c, Method) and c is not Method]
+    assert len(classes) == 1
+    assert classes[0].name not in found
+    check_contract(classes[0](), classes[0].name)
+
+
+def test_a_method_file_in_an_IDBENCH_METHODS_folder_is_found(tmp_path, monkeypatch,
+                                                              fresh_registry):
+    one, two = tmp_path / "one", tmp_path / "two"
+    one.mkdir()
+    two.mkdir()
+    path = write_plugin(one, "extra_method", "extra-method")
+    write_plugin(two, "second", "second-method")
+    # skipped by name (they would fail to load if they were not)
+    (one / "_private.py").write_text("raise ImportError('must not be loaded')\n")
+    (one / "template_mine.py").write_text("raise ImportError('must not be loaded')\n")
+    monkeypatch.setenv("IDBENCH_METHODS", os.pathsep.join([str(one), str(two)]))
+    found = registry()
+    assert found["extra-method"].origin == str(path) and found["extra-method"].cls
+    assert "second-method" in found
+    assert "_private" not in found and "template_mine" not in found
+    assert "smoothing-id" in found                     # the built-in folder is still searched
+    res = get_method("extra-method").fit(scalar_problem(), {})
+    assert isinstance(res, FitResult) and res.method == "extra-method"
+
+
+def test_a_method_with_a_missing_requirement_is_listed_unavailable(tmp_path, monkeypatch,
+                                                                  capsys, fresh_registry):
+    write_plugin(tmp_path, "needs_missing", "needs-missing",
+                 requires=("idbench_no_such_module_xyz",))
+    (tmp_path / "broken_import.py").write_text("import idbench_no_such_module_abc\n")
+    monkeypatch.setenv("IDBENCH_METHODS", str(tmp_path))
+    entry = registry()["needs-missing"]
+    assert entry.cls is None and "idbench_no_such_module_xyz" in entry.reason
+    with pytest.raises(InputError) as exc:
+        get_method("needs-missing")
+    assert "unavailable" in exc.value.message and "idbench_no_such_module_xyz" in exc.value.message
+    broken = registry()["broken_import"]
+    assert broken.cls is None and "import failed" in broken.reason
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "method needs-missing\tunavailable: needs the Python module" in out
+    assert "method output-error\t" in out
+
+
+def test_entry_points_of_the_idbench_methods_group_are_loaded(tmp_path, monkeypatch,
+                                                              fresh_registry):
+    write_plugin(tmp_path, "idbench_ep_demo_pkg", "ep-demo")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    points = [metadata.EntryPoint("ep-demo", "idbench_ep_demo_pkg:PluginMethod",
+                                  "idbench.methods"),
+              metadata.EntryPoint("ep-broken", "idbench_ep_missing_xyz:Nope", "idbench.methods"),
+              metadata.EntryPoint("other", "idbench_ep_missing_xyz:Nope", "other.group")]
+    real = metadata.entry_points
+
+    def entry_points(**kw):
+        if "group" in kw:
+            return [p for p in points if p.group == kw["group"]]
+        return real(**kw)
+
+    monkeypatch.setattr(idm.metadata, "entry_points", entry_points)
+    found = registry()
+    assert found["ep-demo"].cls is not None
+    assert found["ep-demo"].origin == "entry point idbench_ep_demo_pkg:PluginMethod"
+    assert found["ep-broken"].cls is None and "load failed" in found["ep-broken"].reason
+    assert "other" not in found
+    assert isinstance(get_method("ep-demo"), Method)
+
+
+def test_the_documented_entry_point_group_is_the_one_discovery_reads():
+    text = (ROOT / "docs" / "plugins.md").read_text()
+    assert '[project.entry-points."idbench.methods"]' in text
+    assert 'group="idbench.methods"' in Path(idm.__file__).read_text()
