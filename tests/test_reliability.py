@@ -172,14 +172,24 @@ MORE_MODEL_CASES = [
 
 
 @pytest.mark.parametrize("change, field", MORE_MODEL_CASES, ids=[c[1] for c in MORE_MODEL_CASES])
-def test_more_malformed_models(change, field):
+def test_more_malformed_models(tmp_path, capsys, change, field):
+    """Through the command line: exit 2, one line naming the file and field, no traceback,
+    nothing written."""
+    from idbench.cli import main
+    from idbench.simulate import toml_dumps
     doc = {"states": ["x"], "inputs": ["u"], "outputs": ["z"], "noises": ["w"],
            "matrices": {"Phi": [["a"]], "Gamma_u": [[1.0]], "Gamma_w": [[1.0]],
                         "H": [["h"]]},
            "noise": {"Q": [[0.01]], "R": [[0.1]]},
            "parameters": {"a": {"initial": 0.7}, "h": {"initial": 0.3}}}
     doc.update(change)
-    with pytest.raises(InputError) as info:
-        model_from_dict(doc, source="m.toml")
-    assert info.value.field.startswith(field), info.value.line()
-    assert "\n" not in info.value.line()
+    model = tmp_path / "m.toml"
+    model.write_text(toml_dumps(doc))
+    out = tmp_path / "fit.json"
+    code = main(["identify", str(model), str(ROOT / "examples" / "scalar" / "doublet.csv"),
+                 "--output", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert f"{model}: {field}" in err, err
+    assert not out.exists()
