@@ -37,8 +37,5 @@ class Problem:
 
     def max_step(self, theta, direction):
         """Largest α with θ + α d inside [lower, upper] (∞ without bounds)."""
-        lo, hi = self.bounds()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            up = np.where(direction > 0, (hi - theta) / direction, np.inf)
-            dn = np.where(direction < 0, (lo - theta) / direction, np.inf)
-        return float(min(np.min(up, initial=np.inf), np.min(dn, initial=np.inf)))
+        from .optimize import max_step
+        return max_step(theta, direction, *self.bounds())
