@@ -526,6 +526,9 @@ def run_bench(args):
             kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
             scaling = store.cached(("scaling", args.quick), lambda: perf.scaling(**kw))
             write_csv(out / "scaling.csv", perf.SCALING_COLUMNS, scaling)
+        if "perf" in names:
+            from . import perf
+            perf.run_perf(out, quick=args.quick)
     finally:
         signal.signal(signal.SIGTERM, previous)
     from .report import write_report

@@ -525,3 +525,501 @@ def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
                 P[i, j] = s
                 P[j, i] = s
     return quad, logdet, count
+
+
+
+# -- time-invariant engine: recursions in loops, everything else BLAS on cached chunks ----
+#
+# Only y (backward), x̂ (forward) and λ on exact samples are recursions. Every other
+# per-sample product is a matrix product over a chunk of CHUNK samples (numba's np.dot →
+# BLAS dgemm) while the chunk is in cache: the increments d_k, the forward inputs g_k,
+# ν_k, λ_k = S∞x̂_k − y_{k|k}, ŵ_k = −QΓwᵀλ_{k+1} and all gradient matrices at once.
+# Flops per sample (n states, m outputs, nu inputs, q noises; a multiply-add counts 2;
+# c_r = m for a diagonal R, 2m² otherwise; idbench.perf.flops uses the same formulas):
+#
+#   backward_filter       frozen: 2n² (recursion) + 2nm + 2n·nu (d_k)
+#                         exact:  4n³ + 4n²q + 4nq² + q³/3 + 5n² + 4nq + 2n·nu + 2m·nu + 2nm
+#   forward_states        all:    2nu(n+m) (u products) + 2n(m+n) (x̂ [Hᵀ | S∞]) + c_r + 2m
+#                         frozen: + 2n² (recursion) + 2n² (g_k = (ΓwK_w) y_{k+1|k+1} part)
+#                         exact:  + 2n² + 2n·nu + 4nq
+#   multipliers_gradient  all:    2nq (ŵ) + 2(n+m)(n+nu+q) (G, one product)
+#                         exact:  + 2n² + 2nm (λ recursion) or 2n² (anchor)
+
+
+@njit(cache=True)
+def _chol_solve_rows(L, q, B):
+    """B ← (L Lᵀ)⁻¹ B for B (q, c): forward then back substitution, each row update one
+    axpy over the c columns (vectorizable; c ≫ q here)."""
+    c = B.shape[1]
+    for i in range(q):
+        for k in range(i):
+            lik = L[i, k]
+            for j in range(c):
+                B[i, j] -= lik * B[k, j]
+        d = 1.0 / L[i, i]
+        for j in range(c):
+            B[i, j] *= d
+    for i in range(q - 1, -1, -1):
+        for k in range(i + 1, q):
+            lki = L[k, i]
+            for j in range(c):
+                B[i, j] -= lki * B[k, j]
+        d = 1.0 / L[i, i]
+        for j in range(c):
+            B[i, j] *= d
+
+
+@njit(cache=True)
+def _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KBs, wBs, Kw, SG, C, M, T, v, yp, gy):
+    """One exact step k → k−1 of MATH §2, in place:
+
+        C = Q⁻¹ + ΓwᵀSΓw (Cholesky);  K_B = C⁻¹ΓwᵀS → KBs;  w_B = C⁻¹Γwᵀy → wBs;
+        y ← Φᵀ(I − ΓwK_B)ᵀ(y − SΓu u_{k−1});  S ← Φᵀ(S − SΓwK_B)Φ (symmetrized).
+
+    ``Kw`` (q, n) receives C⁻¹Γwᵀ when it has rows (the frozen w_B map). Loops run with
+    contiguous innermost axes (vectorizable); the matrix products are BLAS calls.
+    Returns False if C is not positive definite.
+    """
+    n, q, nu = S.shape[0], Gw.shape[1], u.shape[1]
+    if q > 0:
+        np.dot(S, Gw, SG)             # S Γw
+        np.dot(Gw.T, SG, C)           # Γwᵀ S Γw
+    for a in range(q):
+        for b in range(q):
+            C[a, b] += Qinv[a, b]
+        gy[a] = 0.0
+    for j in range(n):
+        yj = y[j]
+        for a in range(q):
+            gy[a] += Gw[j, a] * yj
+    if q > 0:
+        if not cholesky_inplace(C, q):
+            return False
+        for a in range(q):
+            for j in range(n):
+                KBs[a, j] = SG[j, a]
+            wBs[a] = gy[a]
+        _chol_solve_rows(C, q, KBs)
+        cholesky_solve_inplace(C, q, wBs)
+        if Kw.shape[0] > 0:
+            for a in range(q):
+                for j in range(n):
+                    Kw[a, j] = Gw[j, a]
+            _chol_solve_rows(C, q, Kw)
+    # y: yp = y − S Γu u_{k−1};  v = yp − K_Bᵀ(Γwᵀ yp);  y = Φᵀ v
+    for j in range(n):
+        s = 0.0
+        for c in range(nu):
+            s += Gu[j, c] * u[k - 1, c]
+        v[j] = s
+    for i in range(n):
+        s = y[i]
+        for j in range(n):
+            s -= S[i, j] * v[j]
+        yp[i] = s
+    for a in range(q):
+        s = 0.0
+        for j in range(n):
+            s += Gw[j, a] * yp[j]
+        gy[a] = s
+    for j in range(n):
+        v[j] = yp[j]
+    for a in range(q):
+        ga = gy[a]
+        for j in range(n):
+            v[j] -= KBs[a, j] * ga
+    for i in range(n):
+        y[i] = 0.0
+    for l in range(n):
+        vl = v[l]
+        for i in range(n):
+            y[i] += Phi[l, i] * vl
+    # S: M = S − SΓw K_B;  T = M Φ;  S = Φᵀ T
+    if q > 0:
+        np.dot(SG, KBs, M)
+        for i in range(n):
+            for j in range(n):
+                M[i, j] = S[i, j] - M[i, j]
+    else:
+        M[:, :] = S
+    np.dot(M, Phi, T)
+    np.dot(Phi.T, T, S)
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = s
+            S[j, i] = s
+    return True
+
+
+@njit(cache=True)
+def _add_increment(L, D, p, z, u, k, e, y):
+    """y += L_p(z_k − D u_k) (2m·nu + 2nm flops)."""
+    m, n, nu = z.shape[1], y.shape[0], u.shape[1]
+    for i in range(m):
+        s = z[k, i]
+        for c in range(nu):
+            s -= D[i, c] * u[k, c]
+        e[i] = s
+    for j in range(m):
+        ej = e[j]
+        for i in range(n):
+            y[i] += L[p, i, j] * ej
+
+
+@njit(cache=True)
+def backward_filter(Phi, Gu, Gw, Qinv, W, L, D, pat, full, z, u, freeze_tol, every, chunk,
+                    Y, KB, wB, slot, srow, Sck, S0, Sinf, KBc, Kwc, FT, FSGu):
+    """Backward information filter of MATH §2, time-invariant matrices, k = N−1 … 0.
+
+    Exact steps as :func:`_exact_downdate`, gains in KB[slot[k]], w_B(k) in wB[slot[k]];
+    the increment y += L_p(z_k − D u_k), S += W_p of a measured sample. With
+    ``freeze_tol`` > 0, once S_{k|k} changes by less than freeze_tol·max|S| between two
+    fully measured samples the gains freeze (S∞, K_B, K_w = C⁻¹Γwᵀ, F = Φᵀ(I − ΓwK_B)ᵀ,
+    F S∞ Γu: computed once, reused after later re-convergence; slot[k] = −1) and only
+
+        y_{k|k} = F y_{k+1|k+1} + d_k,   d_k = L(z_k − D u_k) − F S∞ Γu u_k
+
+    runs, d from two BLAS products per chunk (z Lᵀ − u (LD + FS∞Γu)ᵀ), until a sample that
+    is not fully measured sends it back to the exact recursion. Writes Y[k] = y_{k|k}
+    and srow[k]: −1 where S_{k|k} = S∞, the index of a stored S_{k|k} in Sck on every
+    ``every``-th exact row and k = 0, −2 otherwise (see :func:`multipliers_gradient`).
+    ``FT`` receives Fᵀ. S0 ← S_{0|0}.
+
+    Returns (exact steps, checkpoints, 1 if any sample froze); first −1 when KB or Sck ran
+    out of room, −2 when C is not positive definite.
+    """
+    N, n = Y.shape
+    q, nu, m = Gw.shape[1], u.shape[1], z.shape[1]
+    S = np.zeros((n, n))
+    y = np.zeros(n)
+    SG = np.zeros((n, q))
+    C = np.zeros((q, q))
+    M = np.zeros((n, n))
+    T = np.zeros((n, n))
+    Sprev = np.zeros((n, n))
+    Spred = np.zeros((n, n))      # frozen S_{k|k+1}
+    yp = np.zeros(n)
+    v = np.zeros(n)
+    gy = np.zeros(q)
+    e = np.zeros(m)
+    nokw = np.zeros((0, n))
+    LT = np.zeros((m, n))
+    GT = np.zeros((nu, n))
+    dbuf = np.empty((chunk, n))
+    tmp = np.empty((chunk, n))
+    c0 = N
+    can_freeze = freeze_tol > 0.0
+    have_maps = False
+    frozen = False
+    pending = False               # frozen, y already holds y_{k|k+1} (exact downdate)
+    any_frozen = 0
+    have_prev = False
+    used = 0
+    nck = 0
+    since = 0
+    for k in range(N - 1, -1, -1):
+        p = pat[k]
+        if frozen:
+            if p == full and not pending:
+                if k < c0:        # d_k for the next chunk of samples, in cache
+                    c1 = k + 1
+                    c0 = max(0, c1 - chunk)
+                    b = c1 - c0
+                    np.dot(z[c0:c1], LT, dbuf[:b])
+                    if nu > 0:
+                        np.dot(u[c0:c1], GT, tmp[:b])
+                        for r_ in range(b):
+                            for i in range(n):
+                                dbuf[r_, i] -= tmp[r_, i]
+                for i in range(n):
+                    yp[i] = dbuf[k - c0, i]
+                for j in range(n):
+                    yj = y[j]
+                    for i in range(n):
+                        yp[i] += FT[j, i] * yj
+                for i in range(n):
+                    y[i] = yp[i]
+                    Y[k, i] = yp[i]
+                srow[k] = -1
+                slot[k] = -1
+                since = 0
+                if k == 0:
+                    S0[:, :] = Sinf
+                continue
+            if not pending:       # y_{k|k+1} = F y_{k+1|k+1} − F S∞ Γu u_k
+                for i in range(n):
+                    s = 0.0
+                    for c in range(nu):
+                        s -= FSGu[i, c] * u[k, c]
+                    yp[i] = s
+                for j in range(n):
+                    yj = y[j]
+                    for i in range(n):
+                        yp[i] += FT[j, i] * yj
+                for i in range(n):
+                    y[i] = yp[i]
+                slot[k] = -1
+            pending = False
+            if p == full:         # first frozen sample after the converged exact step
+                _add_increment(L, D, p, z, u, k, e, y)
+                for i in range(n):
+                    Y[k, i] = y[i]
+                srow[k] = -1
+                since = 0
+                if k == 0:
+                    S0[:, :] = Sinf
+                continue
+            frozen = False
+            have_prev = False
+            S[:, :] = Spred
+        if p >= 0:
+            _add_increment(L, D, p, z, u, k, e, y)
+            for i in range(n):
+                for j in range(n):
+                    S[i, j] += W[p, i, j]
+        for i in range(n):
+            Y[k, i] = y[i]
+        since += 1
+        if since >= every or k == 0:
+            if nck >= Sck.shape[0]:
+                return -1, nck, any_frozen
+            Sck[nck, :, :] = S
+            srow[k] = nck
+            nck += 1
+            since = 0
+        else:
+            srow[k] = -2
+        if k == 0:
+            S0[:, :] = S
+            break
+        converged = False
+        if can_freeze and p == full:
+            if have_prev:
+                diff = 0.0
+                big = 0.0
+                for i in range(n):
+                    for j in range(n):
+                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
+                        big = max(big, abs(S[i, j]))
+                converged = diff <= freeze_tol * big
+            Sprev[:, :] = S
+            have_prev = True
+        else:
+            have_prev = False
+        if used >= KB.shape[0]:
+            return -1, nck, any_frozen
+        sl = used
+        used += 1
+        slot[k - 1] = sl
+        first = converged and not have_maps
+        if first:
+            Sinf[:, :] = S
+        if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
+                               Kwc if first else nokw, SG, C, M, T, v, yp, gy):
+            return -2, nck, any_frozen
+        if first:
+            KBc[:, :] = KB[sl]
+            _frozen_maps(Phi, Gu, Gw, KBc, Sinf, T, FSGu)
+            for i in range(n):
+                for j in range(n):
+                    FT[j, i] = T[i, j]
+            for i in range(m):          # d_k = z_k LT − u_k GT (row form)
+                for j in range(n):
+                    LT[i, j] = L[full, j, i]
+            for c in range(nu):
+                for j in range(n):
+                    s = FSGu[j, c]
+                    for i in range(m):
+                        s += L[full, j, i] * D[i, c]
+                    GT[c, j] = s
+            Spred[:, :] = S
+            have_maps = True
+        if converged:
+            frozen = True
+            pending = True
+            any_frozen = 1
+    return used, nck, any_frozen
+
+
+@njit(cache=True)
+def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, slot, srow,
+                   frozen, Y, z, u, x0, chunk, X, LAM, R):
+    """Forward smoother, MATH §2, chunk by chunk: the recursion, then BLAS per chunk:
+
+        x̂_{k+1} = A_s x̂_k + g_k on frozen steps (slot[k] = −1),  A_s = (I − ΓwK_B)Φ,
+                  g_k = (I − ΓwK_B)Γu u_k + ΓwK_w y_{k+1|k+1};
+        x̂_{k+1} = Φx̂_k + Γu u_k + Γwŵ_k,  ŵ_k = w_B(k) − K_B(k)(Φx̂_k + Γu u_k) (exact steps);
+        ν_k = z_k − Hx̂_k − Du_k,   r_k = R̃_p ν_k   (``rmode`` 0: one pattern, dense R̃ = Rt[0];
+                  1: one pattern, diagonal R̃ = diag(rdiag); 2: per-sample pattern);
+        λ_k = S∞x̂_k − y_{k|k}   (right where srow[k] = −1; :func:`multipliers_gradient`
+                  overwrites the other rows).
+
+    Three products per chunk: u [((I − ΓwK_B)Γu)ᵀ | Dᵀ] (``UT``; Γuᵀ in place of the first
+    block when nothing froze), y_{k+1|k+1}(ΓwK_w)ᵀ (``MT``) before the recursion,
+    x̂ [Hᵀ | S∞] (``XT``) after it; ``AsT`` = A_sᵀ.
+    Writes X (x̂), R (r) and LAM (λ); returns ½Σ ν_kᵀr_k.
+    """
+    N = z.shape[0]
+    n, nu, q, m = Phi.shape[0], u.shape[1], Gw.shape[1], z.shape[1]
+    PhiT = np.ascontiguousarray(Phi.T)
+    GwT = np.ascontiguousarray(Gw.T)
+    x = x0.copy()
+    a = np.zeros(n)
+    t = np.zeros(n)
+    w = np.zeros(q)
+    g = np.zeros((chunk, n))
+    cu = np.zeros((chunk, n + m))
+    cx = np.empty((chunk, m + n))
+    e = np.empty(m)
+    acc = np.zeros(m)
+    for k0 in range(0, N, chunk):
+        k1 = min(N, k0 + chunk)
+        b = k1 - k0
+        ks = min(k1, N - 1)                     # steps k0 … ks−1 leave this chunk
+        if nu > 0:
+            np.dot(u[k0:k1], UT, cu[:b])
+        if frozen and ks > k0:
+            np.dot(Y[k0 + 1:ks + 1], MT, g[:ks - k0])
+        for k in range(k0, k1):
+            for i in range(n):
+                X[k, i] = x[i]
+            if k == N - 1:
+                break
+            sl = slot[k]
+            if sl < 0:
+                for i in range(n):
+                    t[i] = g[k - k0, i] + cu[k - k0, i]
+                for j in range(n):
+                    xj = x[j]
+                    for i in range(n):
+                        t[i] += AsT[j, i] * xj
+                for i in range(n):
+                    x[i] = t[i]
+                continue
+            if frozen:                          # Γu u_k (else from the chunk product)
+                for i in range(n):
+                    s = 0.0
+                    for c in range(nu):
+                        s += Gu[i, c] * u[k, c]
+                    a[i] = s
+            else:
+                for i in range(n):
+                    a[i] = cu[k - k0, i]
+            for j in range(n):                  # a = Φx̂_k + Γu u_k
+                xj = x[j]
+                for i in range(n):
+                    a[i] += PhiT[j, i] * xj
+            for b_ in range(q):                 # ŵ_k = w_B(k) − K_B(k) a
+                s = wB[sl, b_]
+                for j in range(n):
+                    s -= KB[sl, b_, j] * a[j]
+                w[b_] = s
+            for i in range(n):
+                x[i] = a[i]
+            for b_ in range(q):                 # x̂_{k+1} = a + Γw ŵ_k
+                wb = w[b_]
+                for i in range(n):
+                    x[i] += GwT[b_, i] * wb
+        np.dot(X[k0:k1], XT, cx[:b])
+        for r_ in range(b):
+            k = k0 + r_
+            for i in range(m):
+                e[i] = z[k, i] - cx[r_, i] - cu[r_, n + i]
+            if rmode == 0:
+                for i in range(m):
+                    s = 0.0
+                    for j in range(m):
+                        s += Rt[0, i, j] * e[j]
+                    R[k, i] = s
+            elif rmode == 1:
+                for i in range(m):
+                    R[k, i] = rdiag[i] * e[i]
+            else:
+                p = pat[k]
+                for i in range(m):
+                    s = 0.0
+                    if p >= 0:
+                        for j in range(m):
+                            s += Rt[p, i, j] * e[j]
+                    R[k, i] = s
+            for i in range(m):
+                acc[i] += e[i] * R[k, i]
+            if srow[k] == -1:
+                for i in range(n):
+                    LAM[k, i] = cx[r_, m + i] - Y[k, i]
+    return 0.5 * np.sum(acc)
+
+
+@njit(cache=True)
+def multipliers_gradient(Phi, H, Wmap, srow, Sck, Y, X, u, chunk, LAM, R, Wh, G):
+    """Multipliers on the remaining rows, ŵ and all gradient matrices, k = N−1 … 0:
+
+        λ_k = S_{k|k}x̂_k − y_{k|k}       where S_{k|k} is stored (srow[k] ≥ 0, anchors),
+        λ_k = Φᵀλ_{k+1} − Hᵀr_k           where srow[k] = −2 (λ_N = 0);
+        ŵ_k = −QΓwᵀλ_{k+1}                (``Wmap`` = −ΓwQ, one product per chunk);
+        G = Σ_k [λ_{k+1}; r_k][x̂_k; u_k; ŵ_k]ᵀ   (λ_N = 0, ŵ_{N−1} = 0; the chunk is packed
+                                             once and multiplied once: every gradient
+                                             matrix of MATH §2 is a block of G).
+
+    The anchors keep the adjoint recursion, unstable backwards when Φ is (|eig Φ| > 1),
+    within rounding."""
+    N, n = X.shape
+    m, q, nu = H.shape[0], Wmap.shape[1], u.shape[1]
+    t = np.zeros(n)
+    A = np.empty((chunk, n + m))
+    B = np.empty((chunk, n + nu + q))
+    hr = np.empty((chunk, n))
+    Gt = np.empty(G.shape)
+    G[:, :] = 0.0
+    k1 = N
+    while k1 > 0:
+        k0 = max(0, k1 - chunk)
+        b = k1 - k0
+        recursion = False
+        for k in range(k0, k1):
+            if srow[k] == -2:
+                recursion = True
+                break
+        if recursion:                 # Hᵀr_k for the chunk: one product
+            np.dot(R[k0:k1], H, hr[:b])
+        for k in range(k1 - 1, k0 - 1, -1):
+            c = srow[k]
+            if c == -1:
+                continue
+            if c >= 0:
+                for i in range(n):
+                    s = -Y[k, i]
+                    for j in range(n):
+                        s += Sck[c, i, j] * X[k, j]
+                    LAM[k, i] = s
+                continue
+            for i in range(n):
+                t[i] = -hr[k - k0, i]
+            if k < N - 1:
+                for j in range(n):
+                    lj = LAM[k + 1, j]
+                    for i in range(n):
+                        t[i] += Phi[j, i] * lj
+            for i in range(n):
+                LAM[k, i] = t[i]
+        ks = min(k1, N - 1)
+        if q > 0 and ks > k0:
+            np.dot(LAM[k0 + 1:ks + 1], Wmap, Wh[k0:ks])
+        for r_ in range(b):
+            k = k0 + r_
+            last = k == N - 1
+            for i in range(n):
+                A[r_, i] = 0.0 if last else LAM[k + 1, i]
+                B[r_, i] = X[k, i]
+            for i in range(m):
+                A[r_, n + i] = R[k, i]
+            for c in range(nu):
+                B[r_, n + c] = u[k, c]
+            for c in range(q):
+                B[r_, n + nu + c] = 0.0 if last else Wh[k, c]
+        np.dot(A[:b].T, B[:b], Gt)
+        for i in range(G.shape[0]):
+            for j in range(G.shape[1]):
+                G[i, j] += Gt[i, j]
+        k1 = k0

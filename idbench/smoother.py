@@ -1,7 +1,8 @@
 """The smoothing engine in Python: patterns, steady state, gradient matrices (MATH §2)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import sys
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -17,12 +18,16 @@ class Smoothed:
 
     x (N, n) smoothed states; w (N-1, q) smoothed process noise; lam (N, n) multipliers
     λ_k = ∇V_k(x̂_k); r (N, m) weighted residuals R⁻¹ν̂_k (0 where missing); cost J*.
+    The time-invariant engine also leaves ``G`` = Σ_k [λ_{k+1}; r_k][x̂_k; u_k; ŵ_k]ᵀ, whose
+    blocks are every gradient matrix for the input ``u`` (:func:`gradient_matrices`).
     """
     x: np.ndarray
     w: np.ndarray
     lam: np.ndarray
     r: np.ndarray
     cost: float
+    G: np.ndarray | None = field(default=None, repr=False, compare=False)
+    u: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 def pattern_matrices(H, R, masks):
@@ -82,7 +87,14 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
 @dataclass(frozen=True)
 class BackwardPass:
     """What the backward information filter leaves for the forward pass (MATH §2):
-    S_{0|0}, y_{0|0}, the gains K_B(k) = KB[slot[k]] (KBc where slot[k] = −1), w_B(k)."""
+    S_{0|0}, y_{0|0}, the gains K_B(k) = KB[slot[k]] (KBc where slot[k] = −1), w_B(k).
+
+    Time-varying Φ(k) (the augmented smoother): ``wB`` (N−1, q) holds w_B(k) of every step.
+    Time invariant (:func:`kernels.backward_filter`): ``wB`` holds w_B of the exact steps
+    only (by slot), ``Y`` (N, n) is y_{k|k}, ``srow``/``Sck`` tell where S_{k|k} is S∞
+    (``Sinf``) or stored (anchors of λ), ``Kwc`` is the frozen map K_w = C⁻¹Γwᵀ
+    (w_B(k) = K_w y_{k+1|k+1}), ``frozen`` whether any sample froze.
+    """
     S0: np.ndarray
     y0: np.ndarray
     KB: np.ndarray
@@ -90,14 +102,58 @@ class BackwardPass:
     KBc: np.ndarray
     wB: np.ndarray
     Qinv: np.ndarray
+    Y: np.ndarray | None = None
+    srow: np.ndarray | None = None
+    Sck: np.ndarray | None = None
+    Sinf: np.ndarray | None = None
+    Kwc: np.ndarray | None = None
+    Q: np.ndarray | None = None
+    frozen: bool = False
 
     @property
     def exact_steps(self):
         return int(np.count_nonzero(self.slot >= 0))
 
 
+class _Buffers:
+    """Record-length arrays kept between calls, one per role, handed out again only when
+    nothing else refers to them (reference count: the pool, the local name, the call).
+
+    Fresh arrays of a few MB are page-faulted in on first touch, which on long records
+    costs as much as the arithmetic; a fit evaluates the same record hundreds of times.
+    At most one array per role is kept (the latest size): :func:`release_buffers`.
+    """
+
+    def __init__(self):
+        self._held = {}
+
+    def take(self, role, shape, dtype=float):
+        arr = self._held.get(role)
+        if (arr is not None and arr.shape == shape and arr.dtype == dtype
+                and sys.getrefcount(arr) == 3):
+            return arr
+        arr = np.empty(shape, dtype=dtype)
+        self._held[role] = arr
+        return arr
+
+    def clear(self):
+        self._held.clear()
+
+
+_BUFFERS = _Buffers()
+
+
+def release_buffers():
+    """Drop the record-length arrays the time-invariant engine keeps for reuse."""
+    _BUFFERS.clear()
+
+
 FREEZE_TOL = 1e-13      # relative change of S_{k|k} below which the gains are frozen
 STEADY_ROOM = 4096      # room for exact steps kept by the steady-state smoother at first
+ANCHOR_EVERY = 8        # exact rows between stored S_{k|k} (anchors of the λ recursion)
+CHUNK = 1024            # samples per BLAS product in the time-invariant kernels (in cache)
+SHORT_RECORD = 128      # up to this length the plain loop kernels are faster (no BLAS
+                        # set-up per chunk): the paper's 31-sample example lives here
 
 
 def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False):
@@ -106,22 +162,45 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False):
     ``steady``: freeze the gains once the backward Riccati recursion has converged (to
     FREEZE_TOL) on fully measured samples — exact to that tolerance, O(n²) per frozen
     sample, O(N(n+q)) memory; otherwise every step is exact and stored, O(N q n).
+
+    Time invariant (Φ one slice) and longer than SHORT_RECORD: :func:`kernels.backward_filter`,
+    whose frozen samples cost one n×n product in the loop plus BLAS products over chunks of
+    the record; short records and time-varying Φ(k): :func:`kernels.backward_information`.
     """
     N = z.shape[0]
     n, q = Phis.shape[1], Gw.shape[1]
     Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
     steps = max(N - 1, 0)
-    wB = np.zeros((steps, q))
     slot = np.full(steps, -1, dtype=np.int64)
     KBc, Kwc = np.zeros((q, n)), np.zeros((q, n))
     room = min(steps, STEADY_ROOM) if steady else steps
+    if Phis.shape[0] > 1 or N <= SHORT_RECORD:
+        wB = np.zeros((steps, q))
+        while True:
+            KB = np.zeros((room, q, n))
+            S0, y0, used = kernels.backward_information(
+                Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc, wB,
+                FREEZE_TOL if steady else 0.0)
+            if used >= 0:
+                return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv)
+            room = steps  # slow convergence or many gaps: keep every exact step
+    Y = _BUFFERS.take("y", (N, n))
+    srow = np.empty(N, dtype=np.int64)
+    S0, Sinf = np.zeros((n, n)), np.zeros((n, n))
+    FT, FSGu = np.zeros((n, n)), np.zeros((n, Gu.shape[1]))
     while True:
-        KB = np.zeros((room, q, n))
-        S0, y0, used = kernels.backward_information(
-            Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc, wB,
-            FREEZE_TOL if steady else 0.0)
+        KB = np.empty((room, q, n))
+        wB = np.empty((room, q))
+        Sck = np.empty(((room + 1) // ANCHOR_EVERY + 2, n, n))
+        used, nck, frozen = kernels.backward_filter(
+            Phis[0], Gu, Gw, Qinv, W, L, D, pat, full, z, u, FREEZE_TOL if steady else 0.0,
+            ANCHOR_EVERY, CHUNK, Y, KB, wB, slot, srow, Sck, S0, Sinf, KBc, Kwc, FT, FSGu)
+        if used == -2:
+            raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
         if used >= 0:
-            return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv)
+            return BackwardPass(S0, Y[0].copy(), KB[:used], slot, KBc, wB[:used], Qinv,
+                                Y=Y, srow=srow, Sck=Sck[:nck], Sinf=Sinf, Kwc=Kwc, Q=Q,
+                                frozen=bool(frozen))
         room = steps  # slow convergence or many gaps: keep every exact step
 
 
@@ -139,7 +218,55 @@ def initial_state(bp, x0bar, P0inv, x0_known=False):
 
 
 def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None):
-    """Forward smoother from x̂_0; J* includes ½(x̂_0−x̄_0)ᵀP_0⁻¹(x̂_0−x̄_0) when P0inv given."""
+    """Forward smoother from x̂_0; J* includes ½(x̂_0−x̄_0)ᵀP_0⁻¹(x̂_0−x̄_0) when P0inv given.
+
+    Time invariant (``bp`` from the time-invariant backward pass): the recursion x̂_{k+1} =
+    A_s x̂_k + g_k and, per chunk of samples in cache, ν_k, r_k = R̃_pν_k, λ_k = S∞x̂_k −
+    y_{k|k} (:func:`kernels.forward_states`); then λ on the exact rows, ŵ_k = −QΓwᵀλ_{k+1}
+    and all gradient matrices G (:func:`kernels.multipliers_gradient`), so that
+
+        J* = ½Σ ν_kᵀr_k + ½Σ ŵ_kᵀQ⁻¹ŵ_k,   ½Σ ŵ_kᵀQ⁻¹ŵ_k = −½⟨Γw, G_Γw⟩_F   (MATH §2).
+    """
+    if bp.Y is None:
+        return _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar, P0inv)
+    if Hs.shape[0] != 1:
+        raise ValueError("time-varying H needs a time-varying backward pass (Φ(k))")
+    Phi, H = Phis[0], Hs[0]
+    N, n, q, m, nu = z.shape[0], Phi.shape[0], Gw.shape[1], z.shape[1], u.shape[1]
+    X, LAM, R = _BUFFERS.take("x", (N, n)), _BUFFERS.take("lam", (N, n)), \
+        _BUFFERS.take("r", (N, m))
+    Wh = _BUFFERS.take("w", (max(N - 1, 0), q))
+    UT = np.zeros((nu, n + m))         # u_k [((I − ΓwK_B)Γu)ᵀ | Dᵀ]
+    UT[:, n:] = D.T
+    XT = np.zeros((n, m + n))          # x̂_k [Hᵀ | S∞]
+    XT[:, :m] = H.T
+    if bp.frozen:   # A_s = (I − ΓwK_B)Φ;  g_k = (I − ΓwK_B)Γu u_k + Γw K_w y_{k+1|k+1}
+        IGK = np.eye(n) - Gw @ bp.KBc
+        AsT = np.ascontiguousarray((IGK @ Phi).T)
+        UT[:, :n] = (IGK @ Gu).T
+        MT = np.ascontiguousarray((Gw @ bp.Kwc).T)
+        XT[:, m:] = bp.Sinf
+    else:           # every step exact: the chunk product gives Γu u_k
+        AsT, MT = np.zeros((n, n)), np.zeros((n, n))
+        UT[:, :n] = Gu.T
+    single = Rt.shape[0] == 1 and (pat.size == 0 or pat.min() >= 0)
+    rdiag = np.ascontiguousarray(np.diag(Rt[0]))
+    rmode = (1 if not np.any(Rt[0] - np.diag(rdiag)) else 0) if single else 2
+    cost = kernels.forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, bp.KB,
+                                  bp.wB, bp.slot, bp.srow, bp.frozen, bp.Y, z, u,
+                                  np.asarray(x0, dtype=float), CHUNK, X, LAM, R)
+    G = np.empty((n + m, n + nu + q))
+    kernels.multipliers_gradient(Phi, H, np.ascontiguousarray(-(Gw @ bp.Q)), bp.srow,
+                                 bp.Sck, bp.Y, X, u, CHUNK, LAM, R, Wh, G)
+    cost -= 0.5 * float(np.sum(Gw * G[:n, n + nu:]))
+    if P0inv is not None:
+        d = X[0] - x0bar
+        cost += 0.5 * d @ P0inv @ d
+    return Smoothed(X, Wh, LAM, R, float(cost), G=G, u=u)
+
+
+def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None):
+    """Forward smoother with time-varying Φ(k), H(k) (:func:`kernels.forward_smoother`)."""
     N, n, q, m = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1]
     xs = np.empty((N, n))
     ws = np.empty((max(N - 1, 0), q))
@@ -165,7 +292,15 @@ def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, ste
 
 def gradient_matrices(sm, u):
     """G_Φ = Σλ_{k+1}x̂_kᵀ, G_Γu = Σλ_{k+1}u_kᵀ, G_Γw = Σλ_{k+1}ŵ_kᵀ, G_H = −Σ r_k x̂_kᵀ,
-    G_D = −Σ r_k u_kᵀ (MATH §2, paper eq. 7): one matrix product each over the record."""
+    G_D = −Σ r_k u_kᵀ (MATH §2, paper eq. 7). The time-invariant engine has them already
+    (blocks of ``sm.G``, one product over the record, 2(n+m)(n+nu+q) flops per sample);
+    otherwise one matrix product each."""
+    if sm.G is not None and sm.u is u:
+        n, q = sm.x.shape[1], sm.w.shape[1]
+        nu = sm.G.shape[1] - n - q
+        G = sm.G
+        return {"Phi": G[:n, :n].copy(), "Gamma_u": G[:n, n:n + nu].copy(),
+                "Gamma_w": G[:n, n + nu:].copy(), "H": -G[n:, :n], "D": -G[n:, n:n + nu]}
     lam1 = sm.lam[1:]
     return {"Phi": lam1.T @ sm.x[:-1], "Gamma_u": lam1.T @ u[:-1], "Gamma_w": lam1.T @ sm.w,
             "H": -sm.r.T @ sm.x, "D": -sm.r.T @ u}

@@ -65,7 +65,7 @@ def test_p_scaling_smoothing_flat_ml_grows():
     si, ml = get_method("smoothing-id"), get_method("filter-error-ml")
     jobs = {}
     for p in (2, 58):
-        model, data = bo105_problem(p, N=4000)
+        model, data = bo105_problem(p, N=8000)
         jobs[("si", p)] = (si, Problem(model, data), model.theta0,
                            si.parse_options({"steady_state": "true"}))
         jobs[("ml", p)] = (ml, Problem(model, data), model.theta0, ml.parse_options(ML_STEADY))
