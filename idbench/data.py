@@ -58,6 +58,8 @@ class Dataset:
         if len(weights) != len(maneuvers):
             raise InputError("option", "--weight", f"{len(weights)} weights for "
                              f"{len(maneuvers)} data files")
+        if not all(w > 0 and w < float("inf") for w in weights):
+            raise InputError("option", "--weight", "weights must be positive and finite")
         return cls(maneuvers, weights)
 
 

@@ -150,6 +150,12 @@ class QuasiNewtonRun:
     message: str
 
 
+def polyak_step(f, g, d, floor):
+    """α with f + α ∇Jᵀd = floor: (f − floor)/(−∇Jᵀd), positive along a descent d."""
+    slope = -float(g @ d)
+    return (f - floor) / slope if slope > 0 and f > floor else 1.0
+
+
 def first_step_length(theta, g):
     """Trial α of the first (steepest-descent) step: no parameter moves by more than a tenth
     of the largest |θ_i| (or 0.1); the line search expands from there."""
@@ -189,17 +195,20 @@ def max_step(theta, d, lo, hi):
 
 
 def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
-                 scale_h0=True, H0=None):
+                 scale_h0=True, H0=None, cost_floor=None):
     """Paper eq. 10 with the rank-two update (B4): θ ← θ − α H ∇J, H_0 = I.
 
     The first iteration is steepest descent, as in the paper. With ``scale_h0`` the identity
     is rescaled by pᵀq/qᵀq before the first update (Nocedal & Wright eq. 6.20), which
     removes the units of θ and J from H; without it H_0 = I exactly (the paper's choice).
     ``evaluate(θ)`` → (J, ∇J) (J = inf where the model cannot be evaluated);
-    ``H0``: a starting inverse Hessian instead of the identity (then the first step is a
-    Newton step, α = 1 first, and no rescaling). ``bounds`` (lo, hi): parameters at a
-    bound that the step would cross are held there (projected direction) and steps stop at
-    the first bound; ``iteration`` builds a trace entry. Stops by :func:`converged_by` on J.
+    ``cost_floor``: a known lower bound of J (0 for a sum of squares); the first trial step
+    is then Polyak's, α = (J − floor)/|∇J|², the step that would reach the floor if J
+    fell linearly. ``H0``: a starting inverse Hessian instead of the identity (then the
+    first step is a Newton step, α = 1 first, and no rescaling). ``bounds`` (lo, hi):
+    parameters at a bound that the step would cross are held there (projected direction)
+    and steps stop at the first bound; ``iteration`` builds a trace entry. Stops by
+    :func:`converged_by` on J.
     """
     from .result import Iteration
     iteration = iteration or Iteration
@@ -228,7 +237,10 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
                        "projected gradient is zero (parameters held at bounds: "
                        + ", ".join(str(i) for i in np.flatnonzero(~free)) + ")")
             break
-        alpha0 = first_step_length(theta, d) if it == 0 and H0 is None else 1.0
+        alpha0 = 1.0
+        if it == 0 and H0 is None:
+            alpha0 = (polyak_step(f, g, d, cost_floor) if cost_floor is not None
+                      else first_step_length(theta, d))
         ls = wolfe_line_search(evaluate, theta, d, f, g, alpha0=alpha0,
                                max_alpha=max_step(theta, d, lo, hi))
         if ls.alpha == 0.0 and at_rounding_level(f, g, d):

@@ -371,6 +371,13 @@ def write_report(folder):
     if scaling is not None and len(scaling):
         lines += _scaling_section(folder, scaling)
         figures.append("scaling.png")
+    perf_md = folder / "perf.md"
+    if perf_md.exists():
+        text = perf_md.read_text().splitlines()
+        lines += ["## " + text[0].lstrip("# ")] + [("#" + t if t.startswith("## ") else t)
+                                                 for t in text[1:]] + [""]
+        if (folder / "perf.png").exists():
+            figures.append("perf.png")
     if figures:
         lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     atomic_write(folder / "REPORT.md", "\n".join(lines))

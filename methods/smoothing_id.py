@@ -75,7 +75,7 @@ class SmoothingIdentification(Method):
             H0 = inverse_hessian_guess(hessian_by_differences(
                 lambda th: _gradient_or_nan(problem, th, steady), problem.model.theta0))
         run = quasi_newton(evaluate, problem.model.theta0, options["max_iter"], options["tol"],
-                           bounds=problem.bounds(), H0=H0)
+                           bounds=problem.bounds(), H0=H0, cost_floor=0.0)
         x0s = last.get(run.theta.tobytes())
         if x0s is None:
             x0s = []

@@ -125,6 +125,7 @@ OPTION_CASES = [
     (["--option", "steady_state=maybe"], "steady_state"),
     (["--option", "noequals"], "noequals"),
     (["--weight", "1", "--weight", "2"], "--weight"),
+    (["--weight", "-1"], "--weight"),
     (["--unknown-flag"], "unknown-flag"),
 ]
 
