@@ -14,8 +14,9 @@ def bfgs_inverse_update(Hk, p, q):
     if not pq > 1e-300 * max(1.0, float(p @ p)):
         return Hk, False
     Hq = Hk @ q
-    H = Hk + (1.0 + q @ Hq / pq) * np.outer(p, p) / pq - (np.outer(p, Hq) + np.outer(Hq, p)) / pq
-    return 0.5 * (H + H.T), True
+    c = (1.0 + float(q @ Hq) / pq) / pq
+    # p qᵀH + H q pᵀ = p Hqᵀ + Hq pᵀ (H symmetric): one symmetric rank-two term
+    return Hk + c * np.outer(p, p) - (np.outer(p, Hq) + np.outer(Hq, p)) / pq, True
 
 
 def four_digits_unchanged(j_old, j_new):
@@ -170,10 +171,11 @@ def at_rounding_level(f, g, d):
 
 def projected_direction(Hk, g, theta, lo, hi):
     """−H∇J restricted to the parameters not held at a bound (an active bound is one the
-    step would cross); the reduced direction uses H's free block. Returns (d, free)."""
+    step would cross); the reduced direction uses H's free block. Returns (d, free);
+    ``lo`` None means no bounds."""
     free = np.ones(theta.size, dtype=bool)
-    if not (np.any(theta <= lo) or np.any(theta >= hi)):
-        return -Hk @ g, free
+    if lo is None or not (np.any(theta <= lo) or np.any(theta >= hi)):
+        return -(Hk @ g), free
     for _ in range(theta.size + 1):
         d = np.zeros_like(theta)
         d[free] = -Hk[np.ix_(free, free)] @ g[free]
@@ -185,8 +187,8 @@ def projected_direction(Hk, g, theta, lo, hi):
 
 
 def max_step(theta, d, lo, hi):
-    """Largest α with θ + α d inside [lo, hi] (∞ without bounds)."""
-    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+    """Largest α with θ + α d inside [lo, hi] (∞ without bounds; ``lo`` None: none)."""
+    if lo is None or not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return math.inf
     with np.errstate(divide="ignore", invalid="ignore"):
         up = np.where(d > 0, (hi - theta) / d, np.inf)
@@ -223,8 +225,9 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
     message = f"reached max_iter = {max_iter}"
     converged = False
     it = 0
-    lo, hi = bounds if bounds is not None else (np.full(theta.size, -np.inf),
-                                                 np.full(theta.size, np.inf))
+    lo, hi = bounds if bounds is not None else (None, None)
+    if lo is not None and not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        lo = hi = None
     identity = np.eye(theta.size)
     while it < max_iter:
         d, free = projected_direction(Hk, g, theta, lo, hi)
@@ -259,7 +262,7 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
             converged = False
             break
         it += 1
-        theta_new = np.clip(theta + ls.alpha * d, lo, hi)
+        theta_new = theta + ls.alpha * d if lo is None else np.clip(theta + ls.alpha * d, lo, hi)
         step = theta_new - theta
         g_new = ls.g
         if it == 1 and scale_h0:
