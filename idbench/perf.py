@@ -664,5 +664,7 @@ def scaling(ps=(2, 5, 10, 20, 40, 58), N=1000, Ns=(250, 1000, 4000), p_for_N=20,
 
 def _speed_options(method):
     """Each method in the configuration its users would time: ML with the steady-state
-    filter and analytic sensitivities (the paper's §III set-up), SI exact."""
-    return {"filter-error-ml": {"steady_state": "true"}}.get(method, {})
+    filter and analytic sensitivities (the paper's §III set-up), SI with the steady-state
+    smoother (gains frozen once converged: the exact result to 1e-13)."""
+    return {"filter-error-ml": {"steady_state": "true"},
+            "smoothing-id": {"steady_state": "true"}}.get(method, {})
