@@ -73,6 +73,8 @@ def cmd_identify(args):
     from .method import get_method
     from .model import load_model
     from .problem import Problem
+    if args.output and Path(args.output).is_dir():
+        raise InputError("option", "--output", f"{args.output} is a directory")
     model = load_model(args.model)
     dataset = Dataset.of([load_csv(path, model) for path in args.data], args.weight or None)
     method = get_method(args.method)
@@ -98,6 +100,8 @@ def cmd_identify(args):
 def cmd_simulate(args):
     from .data import atomic_write, write_csv
     from .simulate import find_scenario, model_document, toml_dumps
+    if args.seed is not None and args.seed < 0:
+        raise InputError("option", "--seed", "must be ≥ 0")
     scenario = find_scenario(args.scenario)
     if args.variant and args.variant not in scenario.variants:
         raise InputError("option", "--variant", f"unknown variant {args.variant!r} "
@@ -135,8 +139,13 @@ def main(argv=None):
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2, one line)
         return exc.code
-    try:
-        return COMMANDS[args.command](args)
+    import warnings
+
+    import numpy as np
+    try:  # floating-point warnings are not errors here: non-finite costs are handled
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return COMMANDS[args.command](args)
     except InputError as exc:
         sys.stderr.write(f"idbench: error: {exc.line()}\n")
         return 2

@@ -90,13 +90,14 @@ def load_csv(path, model):
     """Read one maneuver for ``model`` (columns named as its inputs and outputs)."""
     path = Path(path)
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.reader(fh))
     except OSError as exc:
         raise InputError(path, "", f"cannot read: {exc.strerror}") from None
     except (UnicodeDecodeError, csv.Error) as exc:
         raise InputError(path, "", f"not a CSV text file: {exc}") from None
-    rows = [r for r in rows if any(c.strip() for c in r)]
+    # blank lines go; a row of empty cells stays (missing measurements keep their place)
+    rows = [r for r in rows if not (len(r) <= 1 and not "".join(r).strip())]
     if not rows:
         raise InputError(path, "", "empty file (no header)")
     header = [h.strip() for h in rows[0]]
@@ -151,6 +152,9 @@ def atomic_write(path, text):
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a results file is for reading
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

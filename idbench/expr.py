@@ -15,7 +15,8 @@ from __future__ import annotations
 import math
 import re
 
-MAX_DEPTH = 64
+MAX_DEPTH = 64          # nested parentheses and unary signs
+MAX_TREE_DEPTH = 200    # depth of the parse tree (a chain a+a+…+a is as deep as it is long)
 MAX_LENGTH = 2000
 _NUMBER = r"\d+\.?\d*(?:[eE][+-]?\d+)?|\.\d+(?:[eE][+-]?\d+)?"
 _TOKEN = re.compile(rf"\s*(?:({_NUMBER})|([A-Za-z_][A-Za-z_0-9]*)|(.))")
@@ -111,6 +112,16 @@ class _Parser:
         raise ExprError(f"unexpected {kind!r}")
 
 
+def _depth(tree):
+    """Depth of a parse tree, iteratively (the tree may be deeper than the recursion limit)."""
+    deepest, stack = 0, [(tree, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        stack.extend((child, d + 1) for child in node[1:] if isinstance(child, tuple))
+    return deepest
+
+
 def _names(node, acc):
     kind = node[0]
     if kind == "name":
@@ -135,6 +146,8 @@ class Expr:
         self.tree = parser.expr()
         if parser.i != len(tokens):
             raise ExprError(f"unexpected {tokens[parser.i][0]!r} after a complete expression")
+        if _depth(self.tree) > MAX_TREE_DEPTH:
+            raise ExprError(f"expression deeper than {MAX_TREE_DEPTH} operations")
         self.names = frozenset(_names(self.tree, set()))
 
     def __repr__(self):

@@ -76,7 +76,11 @@ class Method:
         spec = self.all_options()
         items = pairs.items() if isinstance(pairs, dict) else [_split(p) for p in pairs]
         out = {k: o.default for k, o in spec.items()}
+        seen = set()
         for key, value in items:
+            if key in seen:
+                raise InputError("option", key, "given twice")
+            seen.add(key)
             if key not in spec:
                 raise InputError("option", key, f"unknown option for {self.name} "
                                  f"(known: {', '.join(sorted(spec))})")

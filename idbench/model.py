@@ -397,6 +397,9 @@ def model_from_dict(doc, source="<model>"):
     if not outputs:
         raise InputError(src, "outputs", "at least one output is needed")
     noises = _names(src, doc, "noises", required=False)
+    if "time" in inputs or "time" in outputs:
+        raise InputError(src, "inputs" if "time" in inputs else "outputs",
+                         "'time' is the data files' time column, not a signal name")
     clash = set(inputs) & set(outputs)
     if clash:
         raise InputError(src, "outputs", f"{sorted(clash)[0]!r} is also an input")
@@ -440,6 +443,8 @@ def model_from_dict(doc, source="<model>"):
     if not isinstance(pars_doc, dict):
         raise InputError(src, "parameters", "must be a table")
     parameters = tuple(_parameter(src, k, v) for k, v in pars_doc.items())
+    if not parameters:
+        raise InputError(src, "parameters", "at least one parameter is needed")
     declared = {par.name for par in parameters}
     used = set()
     for key, mat in matrices.items():
@@ -456,7 +461,12 @@ def model_from_dict(doc, source="<model>"):
                   outputs=outputs, noises=noises, matrices=matrices, Q=Q, R=R, x0=x0, P0=P0,
                   parameters=parameters, source=src,
                   extra={k: doc[k] for k in ("simulation", "variants") if k in doc})
-    model.system(model.theta0)  # expressions must evaluate at the start values
+    ev = model.evaluate(model.theta0)  # expressions must evaluate, finitely, at the start
+    for key, value in ev.values.items():
+        bad = np.argwhere(~np.isfinite(value))
+        if bad.size:
+            r, c = bad[0]
+            raise InputError(src, f"matrices.{key}[{r}][{c}]", "not finite at the start values")
     return model
 
 
@@ -464,9 +474,11 @@ def load_model(path):
     """Read and validate a model (or scenario) TOML file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise InputError(path, "", f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "", "not UTF-8 text") from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -149,6 +149,7 @@ class QuasiNewtonRun:
     iterations: int
     converged: bool
     message: str
+    updates: int = 0        # rank-two updates that went into inverse_hessian
 
 
 def polyak_step(f, g, d, floor):
@@ -225,6 +226,7 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
     message = f"reached max_iter = {max_iter}"
     converged = False
     it = 0
+    updates = 0
     lo, hi = bounds if bounds is not None else (None, None)
     if lo is not None and not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         lo = hi = None
@@ -269,7 +271,8 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
             y = g_new - g
             if step @ y > 0:
                 Hk = (step @ y) / (y @ y) * np.eye(theta.size)
-        Hk, _ = bfgs_inverse_update(Hk, step, g_new - g)
+        Hk, updated = bfgs_inverse_update(Hk, step, g_new - g)
+        updates += updated
         trace.append(iteration(it, ls.f, theta_new.copy(), g_new.copy()))
         done = converged_by(f, ls.f, tol, predicted=0.5 * float(g_new @ Hk @ g_new))
         theta, f, g = theta_new, ls.f, g_new
@@ -280,7 +283,7 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
             break
     if converged and not np.all(np.isfinite(theta)):
         converged, message = False, "non-finite estimates"
-    return QuasiNewtonRun(theta, f, g, Hk, trace, it, converged, message)
+    return QuasiNewtonRun(theta, f, g, Hk, trace, it, converged, message, updates)
 
 
 def hessian_by_differences(gradient, theta, rel_step=1e-5):

@@ -288,8 +288,21 @@ def _monte_carlo(est):
 
 
 def write_report(folder):
-    """REPORT.md and the figures for the CSV files in ``folder``."""
+    """REPORT.md and the figures for the CSV files in ``folder``; InputError when the
+    folder holds no results (no runs.csv, scaling.csv or perf.csv) or a file is malformed."""
+    from .errors import InputError
     folder = Path(folder)
+    if not any((folder / f).exists() for f in ("runs.csv", "scaling.csv", "perf.csv")):
+        raise InputError(folder, "runs.csv", "no results here (run idbench bench first)")
+    try:
+        _write_report(folder)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, KeyError, AttributeError,
+            ValueError, TypeError) as exc:
+        raise InputError(folder, "", f"malformed results file: {type(exc).__name__}: "
+                         f"{exc}") from None
+
+
+def _write_report(folder):
     runs, est = _read(folder, "runs.csv"), _read(folder, "estimates.csv")
     ratios, table1 = _read(folder, "ratios.csv"), _read(folder, "table1.csv")
     trace, contours = _read(folder, "trace.csv"), _read(folder, "contours.csv")

@@ -81,8 +81,14 @@ class SmoothingIdentification(Method):
             x0s = []
             cost_and_gradient(problem, run.theta, steady, keep=x0s)
         message = run.message
-        if options["crb"] == "bfgs":
+        if options["crb"] == "bfgs" and run.updates == 0 and H0 is None:
+            crb = np.full(run.theta.size, np.inf)   # H is still the identity: no bound
+            message += "; no rank-two update was made: CRB unknown (use crb=hessian)"
+        elif options["crb"] == "bfgs":
             crb = np.sqrt(np.clip(np.diag(run.inverse_hessian), 0, None))
+            if run.updates < run.theta.size and H0 is None:
+                message += (f"; BFGS matrix from {run.updates} updates for "
+                            f"{run.theta.size} parameters: CRB rough (crb=hessian is exact)")
         else:
             hess = hessian_by_differences(
                 lambda th: _gradient_or_nan(problem, th, steady), run.theta)

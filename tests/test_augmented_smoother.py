@@ -286,8 +286,14 @@ def test_cli_identify_end_to_end(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["method"] == "augmented-smoother" and doc["converged"] is True
     assert doc["passes"]["augmented_smoother"] == doc["iterations"] + 1
-    a = doc["parameters"]["a"]
-    assert abs(a["estimate"] - 0.9032) < 0.001 and 0.005 < a["crb"] < 0.02
+    # the same J* as smoothing-id (MATH §4): both must land on the same θ within a small
+    # fraction of the CRB (the paper's four-digit rule stops both a little early)
+    si_out = tmp_path / "si.json"
+    assert cli.main(["identify", str(tmp_path / "model.toml"), str(tmp_path / "doublet.csv"),
+                     "--output", str(si_out)]) == 0
+    si = json.loads(si_out.read_text())["parameters"]
+    for name, par in doc["parameters"].items():
+        assert abs(par["estimate"] - si[name]["estimate"]) < 0.05 * par["crb"], name
 
 
 def test_active_bound_gives_the_constrained_minimum():

@@ -66,10 +66,17 @@ def check_contract(method, name):
 @pytest.mark.parametrize("name", AVAILABLE)
 def test_every_available_method_meets_the_contract_on_the_scalar_scenario(name):
     method = get_method(name)
+    if name in SHIPPED:  # every shipped method applies to the scalar scenario: no way out
+        check_contract(method, name)
+        return
     try:
         check_contract(method, name)
-    except InputError as exc:   # the only allowed way out: the model does not fit the method
+    except InputError as exc:   # a third-party method may not fit the scalar model
         pytest.skip(f"{name} does not apply to the scalar scenario: {exc.line()}")
+
+
+SHIPPED = {"smoothing-id", "filter-error-ml", "augmented-smoother", "output-error",
+           "equation-error", "em", "statsmodels-ml"}
 
 
 def test_the_expected_methods_are_discovered():

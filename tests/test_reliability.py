@@ -61,7 +61,7 @@ def test_singular_information_gives_infinite_crb_not_a_crash():
     data = gains_data(model, inputs=False)
     si = get_method("smoothing-id")
     res = si.fit(Problem(model, data), si.parse_options({"crb": "hessian", "max_iter": "5"}))
-    assert np.isinf(res.crb).all() or "not positive definite" in res.message
+    assert not np.all(np.isfinite(res.crb)) and "not positive definite" in res.message
     ml = get_method("filter-error-ml")
     res = ml.fit(Problem(model, data), ml.parse_options({"steady_state": "true",
                                                        "max_iter": "5"}))
@@ -193,3 +193,71 @@ def test_more_malformed_models(tmp_path, capsys, change, field):
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert f"{model}: {field}" in err, err
     assert not out.exists()
+
+
+EXAMPLE = ROOT / "examples" / "scalar"
+
+
+def _bad(capsys, argv, field, target=None):
+    from idbench.cli import main
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert field in lines[0], lines[0]
+    if target is not None:
+        assert not Path(target).exists() or Path(target).is_dir()
+
+
+def test_review_cases_exit_2_with_one_line(tmp_path, capsys):
+    model_text = (EXAMPLE / "model.toml").read_text()
+    data = EXAMPLE / "doublet.csv"
+    out = tmp_path / "fit.json"
+    cases = {
+        "binary.toml": (b"\xff\xfe\x00garbage\x9c", "not UTF-8"),
+        "long.toml": (model_text.replace('H = [["h"]]', 'H = [["' + "+".join(["h"] * 400)
+                                         + '"]]').encode(), "matrices.H[0][0]"),
+        "noparams.toml": (model_text.split("[parameters]")[0].replace('"a"', "0.9").replace(
+            '"h"', "0.5").encode(), "parameters"),
+        "inf.toml": (model_text.replace("Gamma_u = [[1.0]]", 'Gamma_u = [["a*1e200*1e200"]]')
+                     .encode(), "matrices.Gamma_u[0][0]"),
+        "time.toml": (model_text.replace('outputs = ["z"]', 'outputs = ["time"]').encode(),
+                      "outputs"),
+    }
+    for name, (content, field) in cases.items():
+        path = tmp_path / name
+        path.write_bytes(content)
+        _bad(capsys, ["identify", path, data, "--output", out], field, out)
+    _bad(capsys, ["identify", EXAMPLE / "model.toml", data, "--option", "max_iter=3",
+                  "--option", "max_iter=5"], "max_iter")
+    _bad(capsys, ["identify", EXAMPLE / "model.toml", data, "--output", tmp_path], "--output")
+    _bad(capsys, ["simulate", "scalar-doublet", "--seed", "-1", "--output", tmp_path / "s"],
+         "--seed")
+    _bad(capsys, ["report", tmp_path / "nothing"], "runs.csv")
+    assert not (tmp_path / "nothing").exists()
+
+
+def test_bom_and_empty_cells_keep_their_meaning(tmp_path, capsys):
+    text = (EXAMPLE / "doublet.csv").read_text()
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.replace("\n3,", "\n3.5,", 1).encode())
+    _bad(capsys, ["identify", EXAMPLE / "model.toml", bom], "time")  # time column still read
+    doc = {"states": ["x"], "outputs": ["z"], "noises": ["w"],
+           "matrices": {"Phi": [["a"]], "Gamma_w": [[1.0]], "H": [[1.0]]},
+           "noise": {"Q": [[0.1]], "R": [[0.1]]}, "parameters": {"a": {"initial": 0.5}}}
+    model = model_from_dict(doc)
+    gap = tmp_path / "gap.csv"
+    gap.write_text("z,other\n0.1,1\n,\n0.3,3\n\n")
+    man = load_csv(gap, model)
+    assert man.N == 3 and not man.mask[1, 0]
+
+
+def test_no_floating_point_warnings_on_stderr(tmp_path, capsys):
+    from idbench.cli import main
+    model = tmp_path / "huge.toml"
+    model.write_text((EXAMPLE / "model.toml").read_text().replace("Gamma_u = [[1.0]]",
+                                                                   "Gamma_u = [[1e300]]"))
+    main(["identify", str(model), str(EXAMPLE / "doublet.csv")])
+    err = capsys.readouterr().err
+    assert "Warning" not in err and len(err.strip().splitlines()) <= 1
