@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+
+from .kernels import cholesky_inplace as _chol
 from scipy.linalg import (LinAlgError, cho_factor, cho_solve, solve_discrete_are,
                           solve_discrete_lyapunov, solve_triangular)
 
@@ -32,29 +34,7 @@ class FilterError(ValueError):
     """The filter cannot be computed at this θ (DARE fails, unstable filter, Σ not PD)."""
 
 
-# -- small dense helpers (explicit loops; own copies so the cache tracks this file) ------
-
-
-@njit(cache=True)
-def _chol(A, n):
-    """Lower Cholesky factor of A[:n, :n] in place (upper part zeroed); False if not PD."""
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= A[j, k] * A[j, k]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        A[j, j] = d
-        for i in range(j + 1, n):
-            s = A[i, j]
-            for k in range(j):
-                s -= A[i, k] * A[j, k]
-            A[i, j] = s / d
-    for j in range(n):
-        for i in range(j):
-            A[i, j] = 0.0
-    return True
+# -- small dense helpers (the Cholesky factor is the engine's, idbench.kernels) ----------
 
 
 @njit(cache=True)

@@ -12,6 +12,9 @@ import numpy as np
 from numba import njit
 
 # -- small dense helpers (explicit loops; sizes are a few dozen at most) -----------------
+# Also used by idbench/filtering.py and methods/em.py. numba's on-disk cache is keyed on the
+# caller's own file: after editing these helpers, delete the __pycache__ folders (a fresh
+# install or checkout has none).
 
 
 @njit(cache=True)

@@ -72,51 +72,14 @@ from idbench.expr import affine_form
 from idbench.method import Method
 from idbench.optimize import converged_by, crb_from_information, hessian_by_differences
 from idbench.result import FitResult, Iteration
+from idbench.kernels import cholesky_inplace as _chol
+from idbench.kernels import cholesky_solve_inplace as _chol_solve
 from idbench.smoother import kalman, pattern_matrices, smooth
 
 FAILURES = (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
 
 
 # -- RTS covariance pass (explicit loops) ------------------------------------------------
-
-@njit(cache=True)
-def _chol(A, n):
-    """In-place lower Cholesky of A[:n, :n]; False if not positive definite."""
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= A[j, k] * A[j, k]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        A[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= A[i, k] * A[j, k]
-            A[i, j] = t / d
-    for j in range(n):
-        for i in range(j):
-            A[i, j] = 0.0
-    return True
-
-
-@njit(cache=True)
-def _chol_solve(L, n, B):
-    """B ← (LLᵀ)⁻¹B in place, B (n, r)."""
-    r = B.shape[1]
-    for c in range(r):
-        for i in range(n):
-            s = B[i, c]
-            for k in range(i):
-                s -= L[i, k] * B[k, c]
-            B[i, c] = s / L[i, i]
-        for i in range(n - 1, -1, -1):
-            s = B[i, c]
-            for k in range(i + 1, n):
-                s -= L[k, i] * B[k, c]
-            B[i, c] = s / L[i, i]
-
 
 @njit(cache=True)
 def covariance_kernel(Phi, Gw, H, Q, R, mask, P0, Pp, Pf, Ps, Plag):
