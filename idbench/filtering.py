@@ -26,6 +26,7 @@ import numpy as np
 from numba import njit
 
 from .kernels import cholesky_inplace as _chol
+from .kernels import covariance_predict, joseph_update
 from scipy.linalg import (LinAlgError, cho_factor, cho_solve, solve_discrete_are,
                           solve_discrete_lyapunov, solve_triangular)
 
@@ -298,33 +299,7 @@ def tv_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, k0, k1, x, P, e, S):
                 for a in range(ms):
                     s += Kt[a, r_] * ee[a]
                 xh[r_] = s
-            for r_ in range(n):
-                for c in range(n):
-                    s = 1.0 if r_ == c else 0.0
-                    for a in range(ms):
-                        s -= Kt[a, r_] * H[idx[a], c]
-                    IKH[r_, c] = s
-            for r_ in range(n):
-                for c in range(n):
-                    s = 0.0
-                    for l in range(n):
-                        s += IKH[r_, l] * P[l, c]
-                    T[r_, c] = s
-            for r_ in range(n):
-                for b in range(ms):
-                    s = 0.0
-                    for a in range(ms):
-                        s += Kt[a, r_] * R[idx[a], idx[b]]
-                    KR[r_, b] = s              # K R_ss
-            for r_ in range(n):
-                for c in range(r_, n):
-                    s = 0.0
-                    for l in range(n):
-                        s += T[r_, l] * IKH[c, l]
-                    for b in range(ms):
-                        s += KR[r_, b] * Kt[b, c]
-                    Pu[r_, c] = s
-                    Pu[c, r_] = s
+            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, Pu)
         else:
             for r_ in range(n):
                 xh[r_] = x[r_]
@@ -339,19 +314,7 @@ def tv_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, k0, k1, x, P, e, S):
             for c in range(nu_):
                 s += Gu[r_, c] * u[k, c]
             x[r_] = s
-        for r_ in range(n):
-            for c in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += Phi[r_, l] * Pu[l, c]
-                T[r_, c] = s
-        for r_ in range(n):
-            for c in range(r_, n):
-                s = GQG[r_, c]
-                for l in range(n):
-                    s += T[r_, l] * Phi[c, l]
-                P[r_, c] = s
-                P[c, r_] = s
+        covariance_predict(Phi, Pu, GQG, T, P)
     return quad, logdet, True
 
 
@@ -484,33 +447,7 @@ def tv_sensitivity(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dGw, dH, dD, dcov, mask, 
                         t += dKt[a, r_] * ee[a]
                 xh[r_] = s
                 dxh[r_] = t
-            for r_ in range(n):
-                for c in range(n):
-                    s = 1.0 if r_ == c else 0.0
-                    for a in range(ms):
-                        s -= Kt[a, r_] * H[idx[a], c]
-                    IKH[r_, c] = s
-            for r_ in range(n):
-                for c in range(n):
-                    s = 0.0
-                    for l in range(n):
-                        s += IKH[r_, l] * P[l, c]
-                    T[r_, c] = s
-            for r_ in range(n):
-                for b in range(ms):
-                    s = 0.0
-                    for a in range(ms):
-                        s += Kt[a, r_] * R[idx[a], idx[b]]
-                    KR[r_, b] = s              # K R_ss
-            for r_ in range(n):
-                for c in range(r_, n):
-                    s = 0.0
-                    for l in range(n):
-                        s += T[r_, l] * IKH[c, l]
-                    for b in range(ms):
-                        s += KR[r_, b] * Kt[b, c]
-                    Pu[r_, c] = s
-                    Pu[c, r_] = s
+            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, Pu)
             if dcov:
                 for r_ in range(n):
                     for c in range(r_, n):
@@ -540,19 +477,7 @@ def tv_sensitivity(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dGw, dH, dD, dcov, mask, 
                 t += dGu[r_, c] * u[k, c]
             x[r_] = s
             dx[r_] = t
-        for r_ in range(n):
-            for c in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += Phi[r_, l] * Pu[l, c]
-                T[r_, c] = s
-        for r_ in range(n):
-            for c in range(r_, n):
-                s = GQG[r_, c]
-                for l in range(n):
-                    s += T[r_, l] * Phi[c, l]
-                P[r_, c] = s
-                P[c, r_] = s
+        covariance_predict(Phi, Pu, GQG, T, P)
         if dcov:
             # ∂P' = ∂Φ P_u Φᵀ + Φ P_u ∂Φᵀ + Φ ∂P_u Φᵀ + ∂(ΓwQΓwᵀ);  T = Φ P_u already
             for r_ in range(n):

@@ -67,6 +67,60 @@ def cholesky_solve_inplace(L, n, b):
                 b[i, c] = s / L[i, i]
 
 
+@njit(cache=True)
+def joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, out):
+    """Joseph form P⁺ = (I − K H_s) P (I − K H_s)ᵀ + K R_ss Kᵀ, symmetrized, into ``out``
+    (may be P itself). Kt is Kᵀ (ms rows), idx the ms measured channels; IKH, T (n×n) and
+    KR (n×m) are work arrays. K R_ss first: O(n m²) instead of O(n² m²)."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            s = 1.0 if i == j else 0.0
+            for a in range(ms):
+                s -= Kt[a, i] * H[idx[a], j]
+            IKH[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for l in range(n):
+                s += IKH[i, l] * P[l, j]
+            T[i, j] = s
+    for i in range(n):
+        for b in range(ms):
+            s = 0.0
+            for a in range(ms):
+                s += Kt[a, i] * R[idx[a], idx[b]]
+            KR[i, b] = s
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for l in range(n):
+                s += T[i, l] * IKH[j, l]
+            for b in range(ms):
+                s += KR[i, b] * Kt[b, j]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@njit(cache=True)
+def covariance_predict(Phi, P, GQG, T, out):
+    """P⁺ = Φ P Φᵀ + Γw Q Γwᵀ, symmetrized, into ``out`` (may be P); T (n×n) is work."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for l in range(n):
+                s += Phi[i, l] * P[l, j]
+            T[i, j] = s
+    for i in range(n):
+        for j in range(i, n):
+            s = GQG[i, j]
+            for l in range(n):
+                s += T[i, l] * Phi[j, l]
+            out[i, j] = s
+            out[j, i] = s
+
+
 # -- backward information filter (MATH §2) ----------------------------------------------
 
 
@@ -427,6 +481,7 @@ def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
     e = np.zeros(m)
     IKH = np.zeros((n, n))
     T = np.zeros((n, n))
+    KR = np.zeros((n, m))
     quad = 0.0
     logdet = 0.0
     count = 0
@@ -478,29 +533,7 @@ def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
                 for a in range(ms):
                     s += Kt[a, j] * e[a]
                 x[j] = s
-            # Joseph form: P = (I-KH) P (I-KH)ᵀ + K R Kᵀ
-            for i in range(n):
-                for j in range(n):
-                    s = 1.0 if i == j else 0.0
-                    for a in range(ms):
-                        s -= Kt[a, i] * H[idx[a], j]
-                    IKH[i, j] = s
-            for i in range(n):
-                for j in range(n):
-                    s = 0.0
-                    for l in range(n):
-                        s += IKH[i, l] * P[l, j]
-                    T[i, j] = s
-            for i in range(n):
-                for j in range(i, n):
-                    s = 0.0
-                    for l in range(n):
-                        s += T[i, l] * IKH[j, l]
-                    for a in range(ms):
-                        for b in range(ms):
-                            s += Kt[a, i] * R[idx[a], idx[b]] * Kt[b, j]
-                    P[i, j] = s
-                    P[j, i] = s
+            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, P)
         for i in range(n):
             xfilt[k, i] = x[i]
         if k == N - 1:
@@ -514,19 +547,7 @@ def kalman_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, x0, P0, xpred, xfilt):
                 s += Gu[i, c] * u[k, c]
             xn[i] = s
         x[:] = xn
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += Phi[i, l] * P[l, j]
-                T[i, j] = s
-        for i in range(n):
-            for j in range(i, n):
-                s = GQG[i, j]
-                for l in range(n):
-                    s += T[i, l] * Phi[j, l]
-                P[i, j] = s
-                P[j, i] = s
+        covariance_predict(Phi, P, GQG, T, P)
     return quad, logdet, count
 
 

@@ -74,6 +74,7 @@ from idbench.optimize import converged_by, crb_from_information, hessian_by_diff
 from idbench.result import FitResult, Iteration
 from idbench.kernels import cholesky_inplace as _chol
 from idbench.kernels import cholesky_solve_inplace as _chol_solve
+from idbench.kernels import covariance_predict, joseph_update
 from idbench.smoother import kalman, pattern_matrices, smooth
 
 FAILURES = (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
@@ -105,6 +106,7 @@ def covariance_kernel(Phi, Gw, H, Q, R, mask, P0, Pp, Pf, Ps, Plag):
     Kt = np.zeros((m, n))
     IKH = np.zeros((n, n))
     T = np.zeros((n, n))
+    KR = np.zeros((n, m))
     for k in range(N):
         for i in range(n):
             for j in range(n):
@@ -131,46 +133,13 @@ def covariance_kernel(Phi, Gw, H, Q, R, mask, P0, Pp, Pf, Ps, Plag):
                 return False
             Ktv = Kt[:ms]
             _chol_solve(S, ms, Ktv)    # Kᵀ = S⁻¹ H_s P
-            for i in range(n):
-                for j in range(n):
-                    s = 1.0 if i == j else 0.0
-                    for a in range(ms):
-                        s -= Kt[a, i] * H[idx[a], j]
-                    IKH[i, j] = s
-            for i in range(n):
-                for j in range(n):
-                    s = 0.0
-                    for l in range(n):
-                        s += IKH[i, l] * P[l, j]
-                    T[i, j] = s
-            for i in range(n):
-                for j in range(i, n):
-                    s = 0.0
-                    for l in range(n):
-                        s += T[i, l] * IKH[j, l]
-                    for a in range(ms):
-                        for b in range(ms):
-                            s += Kt[a, i] * R[idx[a], idx[b]] * Kt[b, j]
-                    P[i, j] = s
-                    P[j, i] = s
+            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, P)
         for i in range(n):
             for j in range(n):
                 Pf[k, i, j] = P[i, j]
         if k == N - 1:
             break
-        for i in range(n):
-            for j in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += Phi[i, l] * P[l, j]
-                T[i, j] = s
-        for i in range(n):
-            for j in range(i, n):
-                s = GQG[i, j]
-                for l in range(n):
-                    s += T[i, l] * Phi[j, l]
-                P[i, j] = s
-                P[j, i] = s
+        covariance_predict(Phi, P, GQG, T, P)
     # backward RTS pass
     L = np.zeros((n, n))
     Jt = np.zeros((n, n))     # J_kᵀ = P_{k+1|k}⁻¹ Φ P_{k|k}
