@@ -27,7 +27,7 @@ report: $(STAMP)
 	$(BIN)/idbench report results
 
 lint: $(STAMP)
-	$(BIN)/ruff check idbench methods tests
+	$(BIN)/ruff check idbench tests tools
 
 clean:
 	rm -rf $(VENV) .pytest_cache

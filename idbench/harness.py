@@ -23,7 +23,7 @@ from .method import get_method, registry
 from .problem import Problem
 from .simulate import find_scenario, simulate_outputs
 
-REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+REFERENCE = Path(__file__).resolve().parent / "reference"
 DEFAULT_SCENARIOS = ("scalar-doublet",)
 PAPER_METHODS = ("smoothing-id", "filter-error-ml", "augmented-smoother")
 

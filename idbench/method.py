@@ -12,17 +12,16 @@ points of the group ``idbench.methods`` in other installed packages.
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import sys
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InputError
-
-ROOT = Path(__file__).resolve().parent.parent
-METHOD_DIRS = [ROOT / "methods"]
-
 
 @dataclass(frozen=True)
 class Option:
@@ -62,11 +61,14 @@ COMMON_OPTIONS = {
 
 
 class Method:
-    """Base class: subclasses set ``name``, ``summary``, ``options`` and implement fit."""
+    """Base class: subclasses set ``name``, ``summary``, ``options`` and either declare an
+    objective and a driver (``objective(problem, options)`` → :class:`idbench.driver.Objective`,
+    ``driver = "quasi-newton" | "gauss-newton"``) or implement ``fit`` themselves."""
     name = ""
     summary = ""
     options: dict = {}
     requires: tuple = ()   # importable modules the method needs
+    driver: str | None = None
 
     def all_options(self):
         return {**COMMON_OPTIONS, **self.options}
@@ -91,11 +93,24 @@ class Method:
             raise InputError("option", "tol", "must be positive")
         return out
 
+    def objective(self, problem, options):
+        raise NotImplementedError(f"{self.name} declares no objective")
+
     def fit(self, problem, options):
-        raise NotImplementedError
+        """The whole identification: the declared driver on the declared objective."""
+        from .driver import drive
+        return drive(self, self.objective(problem, options), options)
 
     def evaluate(self, problem, theta, options):
-        raise NotImplementedError
+        """One cost-and-gradient evaluation at θ (what the benchmark times as a gradient):
+        (J, ∇J), or (inf, None) where the objective cannot be computed."""
+        from .driver import safely
+        obj = self.objective(problem, options)
+        theta = np.asarray(theta, dtype=float)
+        pt = safely(obj.evaluate, obj.full(theta), False)
+        if pt is None or not np.isfinite(pt.cost):
+            return math.inf, None
+        return pt.cost, pt.gradient[:theta.size]
 
 
 def _split(pair):
@@ -114,12 +129,18 @@ class Entry:
     reason: str = ""
 
 
-def _load_file(path):
+def load_file(path):
+    """Import a plug-in file by path under a private module name (nothing is installed)."""
+    path = Path(path)
     mod_name = f"_idbench_plugin_{path.stem}"
     spec = importlib.util.spec_from_file_location(mod_name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[mod_name] = module
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[mod_name]
+        raise
     return module
 
 
@@ -136,45 +157,61 @@ def _check_requires(cls):
     return ""
 
 
+def _entry(cls, origin):
+    reason = _check_requires(cls)
+    return Entry(cls.name, origin, None if reason else cls, reason)
+
+
+def _file_entries(path):
+    """The methods a plug-in file defines; a file that fails to load is one unavailable
+    entry named after the file, and a warning on stderr (never an error of the caller)."""
+    try:
+        return [_entry(cls, str(path)) for cls in _classes(load_file(path))]
+    except Exception as exc:  # a broken plug-in file must not break idbench
+        print(f"idbench: warning: plug-in {path} not loaded: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        return [Entry(path.stem, str(path), None, f"import failed: {exc}")]
+
+
 _REGISTRY = None
 
 
 def registry():
-    """All methods by name: methods/*.py (not template_*), then entry points."""
+    """All methods by name: entry points of the group ``idbench.methods`` (the shipped
+    methods are registered there by idbench's own pyproject), then the ``*.py`` files of the
+    folders on ``IDBENCH_METHODS`` (not ``_*`` or ``template_*``); a later one replaces an
+    earlier one of the same name."""
     global _REGISTRY
     if _REGISTRY is not None:
         return _REGISTRY
     found = {}
-    dirs = list(METHOD_DIRS) + [Path(p) for p in os.environ.get("IDBENCH_METHODS", "").split(
-        os.pathsep) if p]
-    for folder in dirs:
-        for path in sorted(folder.glob("*.py")):
-            if path.name.startswith(("_", "template_")):
-                continue
-            try:
-                classes = _classes(_load_file(path))
-            except ImportError as exc:
-                found[path.stem] = Entry(path.stem, str(path), None, f"import failed: {exc}")
-                continue
-            for cls in classes:
-                reason = _check_requires(cls)
-                found[cls.name] = Entry(cls.name, str(path), None if reason else cls, reason)
     for ep in metadata.entry_points(group="idbench.methods"):
         try:
             cls = ep.load()
         except Exception as exc:  # a broken third-party plug-in must not break idbench
             found[ep.name] = Entry(ep.name, f"entry point {ep.value}", None, f"load failed: {exc}")
             continue
-        reason = _check_requires(cls)
-        found[cls.name] = Entry(cls.name, f"entry point {ep.value}", None if reason else cls,
-                                reason)
+        found[cls.name] = _entry(cls, f"entry point {ep.value}")
+    for folder in [Path(p) for p in os.environ.get("IDBENCH_METHODS", "").split(os.pathsep) if p]:
+        for path in sorted(folder.glob("*.py")):
+            if not path.name.startswith(("_", "template_")):
+                found.update((e.name, e) for e in _file_entries(path))
     _REGISTRY = found
     return found
 
 
 def get_method(name):
     """An instance of the method ``name``; InputError if unknown or unavailable."""
-    entry = registry().get(name)
+    if name.endswith(".py"):
+        if not Path(name).is_file():
+            raise InputError("option", "--method", f"no such plug-in file {name!r}")
+        entries = [e for e in _file_entries(Path(name))]
+        if len(entries) != 1:
+            raise InputError("option", "--method", f"{name} must define exactly one method "
+                             f"(found {len(entries)})")
+        entry = entries[0]
+    else:
+        entry = registry().get(name)
     if entry is None:
         known = ", ".join(sorted(k for k, e in registry().items() if e.cls))
         raise InputError("option", "--method", f"unknown method {name!r} (known: {known})")

@@ -111,7 +111,9 @@ class Model:
     parameters: tuple
     source: str = "<model>"
     extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants, bench
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+    # derived data (the parsed structure, the latest evaluation): never passed to __init__,
+    # so dataclasses.replace(model, ...) starts from an empty cache and cannot go stale
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     # -- sizes and θ ---------------------------------------------------------------
     @property

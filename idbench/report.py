@@ -89,7 +89,7 @@ def _figures(folder, trace, contours):
     return made
 
 
-REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+REFERENCE = Path(__file__).resolve().parent / "reference"
 TABLE4 = [("dutch_roll", "oscillatory", 2.5), ("phugoid", "oscillatory", 0.32),
           ("roll_subsidence", "real", 8.5), ("pitch_subsidence", "real", 4.3),
           ("pitch_heave", "real", 0.70), ("spiral", "real", 0.028)]

@@ -36,6 +36,7 @@ class FitResult:
     initial_states: tuple = ()
     message: str = ""
     options: dict = field(default_factory=dict)
+    crb_method: str = ""        # how the CRBs were obtained (e.g. "BFGS matrix (paper eq. 36)")
 
     def __post_init__(self):
         if self.converged and not np.all(np.isfinite(self.estimates)):
@@ -46,7 +47,6 @@ class FitResult:
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "no minimum: parameters run away ("
                                + ", ".join(away) + "); " + self.message)
-
 
     def to_json(self):
         """The JSON object of CONTRACT §3 (non-finite numbers become null)."""
@@ -61,6 +61,7 @@ class FitResult:
             "parameters": {n: {"estimate": num(e), "crb": num(c)}
                            for n, e, c in zip(self.names, self.estimates, self.crb)},
             "initial_states": [[num(v) for v in x] for x in self.initial_states],
+            "crb_method": self.crb_method,
             "passes": {k: int(v) for k, v in self.passes.items()},
             "message": self.message,
         }

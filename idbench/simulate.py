@@ -14,8 +14,7 @@ from .data import Dataset, make_maneuver
 from .errors import InputError
 from .model import model_from_dict
 
-ROOT = Path(__file__).resolve().parent.parent
-SCENARIO_DIRS = [ROOT / "scenarios"]
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenario files
 
 
 # -- input designs ------------------------------------------------------------------------
@@ -146,11 +145,8 @@ def _merge(doc, overrides):
 def find_scenario(name):
     """A scenario by name (scenarios/NAME.toml) or path."""
     path = Path(name)
-    if not path.suffix:
-        for folder in SCENARIO_DIRS:
-            if (folder / f"{name}.toml").exists():
-                path = folder / f"{name}.toml"
-                break
+    if not path.suffix and (SCENARIO_DIR / f"{name}.toml").exists():
+        path = SCENARIO_DIR / f"{name}.toml"
     if not path.exists():
         raise InputError(name, "", f"no such scenario (known: {', '.join(list_scenarios())})")
     try:
@@ -161,7 +157,7 @@ def find_scenario(name):
 
 
 def list_scenarios():
-    return sorted(p.stem for folder in SCENARIO_DIRS for p in folder.glob("*.toml"))
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
 # -- writing model files ------------------------------------------------------------------

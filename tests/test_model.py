@@ -10,7 +10,7 @@ from idbench.model import DISCRETE, model_from_dict
 from idbench.simulate import find_scenario, fix_parameters
 from test_gradient import THETA, doc
 
-REFERENCE = Path(__file__).resolve().parent.parent / "reference"
+REFERENCE = Path(__file__).resolve().parent.parent / "idbench" / "reference"
 
 
 @pytest.mark.parametrize("time", ["discrete", "continuous"])
@@ -66,3 +66,14 @@ def test_bo105_truth_reproduces_table4(column):
     assert heave == pytest.approx(modes[("pitch_heave", "real_pole_1_s")], rel=0.01)
     assert spiral == pytest.approx(modes[("spiral", "real_pole_1_s")], abs=0.001)
     assert model.p == 58 and model.n == 12 and len(model.outputs) == 11
+
+
+def test_a_replaced_model_does_not_reuse_the_old_evaluation():
+    """dataclasses.replace must not carry the derived cache over (it once returned the old Q)."""
+    from dataclasses import replace
+    model = find_scenario("scalar-doublet").model("correct-q")
+    theta = model.theta0
+    assert model.system(theta).Q[0, 0] == 0.01           # evaluated, so the cache is filled
+    other = replace(model, Q=np.array([[0.1]]))
+    assert other.system(theta).Q[0, 0] == 0.1
+    assert model.system(theta).Q[0, 0] == 0.01

@@ -82,8 +82,8 @@ SHIPPED = {"smoothing-id", "filter-error-ml", "augmented-smoother", "output-erro
 def test_the_expected_methods_are_discovered():
     for name in ("smoothing-id", "augmented-smoother", "output-error", "equation-error", "em"):
         assert name in AVAILABLE
-    for name in ("output-error", "equation-error", "em"):
-        assert registry()[name].origin.endswith(".py")
+    for name in ("output-error", "equation-error", "em"):      # shipped: idbench's own entry points
+        assert registry()[name].origin.startswith("entry point idbench.methods.")
 
 
 # -- discovery ---------------------------------------------------------------------------------
@@ -132,7 +132,7 @@ def write_plugin(folder, stem, name, requires=()):
 
 
 def test_template_is_skipped_by_discovery_but_is_a_working_method(fresh_registry):
-    path = ROOT / "methods" / "template_method.py"
+    path = ROOT / "idbench" / "methods" / "template_method.py"
     assert path.exists()
     found = registry()
     assert not any(e.origin.endswith("template_method.py") for e in found.values())
@@ -161,7 +161,7 @@ def test_a_method_file_in_an_IDBENCH_METHODS_folder_is_found(tmp_path, monkeypat
     assert found["extra-method"].origin == str(path) and found["extra-method"].cls
     assert "second-method" in found
     assert "_private" not in found and "template_mine" not in found
-    assert "smoothing-id" in found                     # the built-in folder is still searched
+    assert "smoothing-id" in found                     # the shipped methods are still there
     res = get_method("extra-method").fit(scalar_problem(), {})
     assert isinstance(res, FitResult) and res.method == "extra-method"
 

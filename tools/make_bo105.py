@@ -29,7 +29,7 @@ SENSORS = {"k_u": (1.0, 0.98), "k_v": (1.0, 1.03), "k_w": (1.0, 1.02),
 
 
 def main():
-    rows = {r["derivative"]: r for r in csv.DictReader(open(ROOT / "reference" /
+    rows = {r["derivative"]: r for r in csv.DictReader(open(ROOT / "idbench" / "reference" /
                                                             "bo105_derivatives.csv"))}
     free = {k: r for k, r in rows.items() if r["assumed_zero"] == "false"}
     n = len(STATES)
@@ -165,7 +165,7 @@ max_iter = 50
 [variants.x0-estimated.bench.options.filter-error-ml]
 estimate_initial_state = true
 '''
-    (ROOT / "scenarios" / "bo105-3211.toml").write_text(text)
+    (ROOT / "idbench" / "scenarios" / "bo105-3211.toml").write_text(text)
 
 
 if __name__ == "__main__":

@@ -58,18 +58,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import LinAlgError
 
 from idbench import filtering as flt
 from idbench.errors import InputError
+from idbench.driver import Objective, ObjectiveError, Point
 from idbench.method import Method, Option
-from idbench.optimize import converged_by, crb_from_information
-from idbench.result import FitResult, Iteration
 from idbench.smoother import patterns
 
 CHUNK_DOUBLES = 1 << 23      # bound on the stored sensitivities per chunk (64 MB)
 PERTURB_STEP = 1e-7          # relative forward-difference step of the perturbation variant
-HALVINGS = 30                # step halvings before giving up
 
 _FAIL = (flt.FilterError, LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
 _KEYS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
@@ -390,35 +388,50 @@ def _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys, pK, dsys, 
         dS[:b] /= step
 
 
-def _direction(M, g, free=None):
-    """Gauss–Newton step d = −M⁻¹g (Cholesky; a little Levenberg damping if singular)."""
-    size = g.size
-    free = np.ones(size, bool) if free is None else free
-    d = np.zeros(size)
-    if not free.any():
-        return d
-    Mf = M[np.ix_(free, free)]
-    scale = max(float(np.max(np.abs(np.diag(Mf)), initial=0.0)), 1e-300)
-    for lam in (0.0, 1e-12, 1e-9, 1e-6, 1e-3, 1.0):
+class FilterErrorObjective(Objective):
+    """J_T at φ = [θ; x_0 per maneuver]: one filter pass (trial points), then p sensitivity
+    passes for ∇J_T and the information M of eq. 14 (the Gauss–Newton curvature)."""
+    curvature = "gauss-newton"
+    curvature_label = "information matrix (paper eq. 14)"
+
+    def __init__(self, problem, options):
+        st = settings(options)
+        options = dict(options, sensitivity="analytic" if st.analytic else "perturbation")
+        super().__init__(problem, options)
+        self.setup = _Setup(problem, st)
+        model = problem.model
+        if st.x0_est:
+            self.extra_names = tuple(f"x0[{j}].{s}" for j in range(len(self.setup.mans))
+                                     for s in model.states)
+
+    def extra_start(self):
+        return np.concatenate([self.setup.x0bar] * (len(self.extra_names) // self.setup.n)
+                              if self.extra_names else [np.zeros(0)])
+
+    def trial(self, x):
         try:
-            c = cho_factor(Mf + lam * scale * np.eye(Mf.shape[0]))
-        except LinAlgError:
-            continue
-        d[free] = -cho_solve(c, g[free])
-        return d
-    d[free] = -g[free] / scale
-    return d
+            nom = filter_pass(self.problem, self.setup, x)
+        except _FAIL as exc:
+            raise ObjectiveError(f"filter cannot be computed: {exc}") from None
+        return Point(nom.phi, nom.cost, data=nom)
 
+    def evaluate(self, x, curvature=True):
+        point = x if isinstance(x, Point) else self.trial(x)
+        try:
+            g, M = sensitivities(self.problem, self.setup, point.data, want_info=curvature)
+        except _FAIL as exc:
+            raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
+        return Point(point.x, point.cost, g, M, data=point.data)
 
-def _predicted(M, g, d):
-    """Decrease the Gauss–Newton model predicts along d: −(∇Jᵀd + ½dᵀMd) (≥ 0)."""
-    return max(-(float(g @ d) + 0.5 * float(d @ M @ d)), 0.0)
+    def initial_states(self, point):
+        return tuple(np.array(x, dtype=float) for x in self.setup.x0s(point.x))
 
 
 class FilterErrorML(Method):
     name = "filter-error-ml"
     summary = ("filter-error maximum likelihood: Kalman filter + one sensitivity pass per "
                "parameter; Gauss–Newton (paper §III)")
+    driver = "gauss-newton"
     options = {
         "steady_state": Option(bool, False, "steady-state filter (DARE) instead of the exact "
                                "time-varying filter from x̄0, P0"),
@@ -434,118 +447,5 @@ class FilterErrorML(Method):
                                          "parameters"),
     }
 
-    def evaluate(self, problem, theta, options):
-        st = settings(options)
-        setup = _Setup(problem, st)
-        theta = np.asarray(theta, dtype=float)
-        phi = theta
-        if theta.size != setup.size:
-            phi = np.concatenate([theta] + [setup.x0bar] * (len(setup.mans) if st.x0_est
-                                                            else 0))
-        try:
-            nom = filter_pass(problem, setup, phi)
-            g, _ = sensitivities(problem, setup, nom, want_info=False)
-        except _FAIL:
-            return math.inf, None
-        return nom.cost, g[:theta.size]
-
-    def fit(self, problem, options):
-        st = settings(options)
-        setup = _Setup(problem, st)
-        model = problem.model
-        p, tol = setup.p, options["tol"]
-        phi = np.concatenate([model.theta0] + ([setup.x0bar] * len(setup.mans)
-                                               if st.x0_est else []))
-        opts = dict(options)
-        opts["sensitivity"] = "analytic" if st.analytic else "perturbation"
-        lo, hi = problem.bounds()
-
-        def result(nom, g, M, converged, it, trace, message):
-            if M is not None:
-                crb, ok = crb_from_information(M)
-                if not ok:
-                    message += "; information matrix singular: CRB infinite"
-            else:
-                crb = np.full(setup.size, math.inf)
-            x0s = tuple(np.array(x, dtype=float) for x in setup.x0s(nom.phi if nom else phi))
-            est = nom.phi[:p] if nom else phi[:p]
-            return FitResult(method=self.name, names=model.names, estimates=est.copy(),
-                             crb=crb[:p], cost=nom.cost if nom else math.inf,
-                             converged=converged, iterations=it, trace=tuple(trace),
-                             passes=dict(problem.passes),
-                             gradient_passes=sum(len(setup.local(j)) + 1
-                                                 for j in range(len(setup.mans))),
-                             initial_states=x0s, message=message, options=opts)
-
-        try:
-            nom = filter_pass(problem, setup, phi)
-            g, M = sensitivities(problem, setup, nom)
-        except _FAIL as exc:
-            trace = [Iteration(0, math.inf, phi[:p].copy(), np.full(p, np.nan))]
-            return result(None, None, None, False, 0, trace,
-                          f"filter cannot be computed at the start values: {exc}")
-        trace = [Iteration(0, nom.cost, nom.phi[:p].copy(), g[:p].copy())]
-        it, converged = 0, False
-        message = f"reached max_iter = {options['max_iter']}"
-        d = self._step(M, g, nom.phi, lo, hi, p)
-        while it < options["max_iter"]:
-            predicted = _predicted(M, g, d)
-            alpha = min(1.0, problem.max_step(nom.phi[:p], d[:p]))  # d is feasible: ≈ 1
-            trial = None
-            for _ in range(HALVINGS):
-                if not alpha > 0:
-                    break
-                try:
-                    cand = filter_pass(problem, setup, nom.phi + alpha * d)
-                except _FAIL:
-                    cand = None
-                if cand is not None and cand.cost < nom.cost:
-                    trial = cand
-                    break
-                alpha *= 0.5
-            if trial is None:
-                converged = converged_by(nom.cost, nom.cost, tol, predicted=predicted)
-                message = ("no lower cost along the Gauss–Newton step; predicted decrease "
-                           "below the stopping rule" if converged else
-                           "step halving found no lower cost")
-                break
-            try:
-                g_new, M_new = sensitivities(problem, setup, trial)
-            except _FAIL as exc:
-                message = f"sensitivities cannot be computed at the new point: {exc}"
-                break
-            it += 1
-            d_new = self._step(M_new, g_new, trial.phi, lo, hi, p)
-            pred_new = _predicted(M_new, g_new, d_new)
-            trace.append(Iteration(it, trial.cost, trial.phi[:p].copy(), g_new[:p].copy()))
-            done = converged_by(nom.cost, trial.cost, tol, predicted=pred_new)
-            nom, g, M, d = trial, g_new, M_new, d_new
-            if done:
-                converged = True
-                message = ("J unchanged in four significant digits" if tol is None
-                           else f"relative change of J below tol = {tol:g}")
-                break
-        if converged and not np.all(np.isfinite(nom.phi)):
-            converged, message = False, "non-finite estimates"
-        return result(nom, g, M, converged, it, trace, message)
-
-    @staticmethod
-    def _step(M, g, phi, lo, hi, p):
-        """Gauss–Newton direction inside the bounds (active set): a parameter whose step
-        would leave [lower, upper] is moved to its bound and held there, the others are
-        re-solved given that move, until the full step is feasible. θ + αd then stays
-        feasible for every α ∈ [0, 1]."""
-        size = g.size
-        th = phi[:p]
-        fixed = np.zeros(size, bool)
-        dc = np.zeros(size)
-        for _ in range(p + 1):
-            d = _direction(M, g + M @ dc, ~fixed) + dc
-            new = th + d[:p]
-            viol = np.zeros(size, bool)
-            viol[:p] = ~fixed[:p] & ((new < lo) | (new > hi))
-            if not viol.any():
-                return d
-            fixed |= viol
-            dc[:p] = np.where(fixed[:p], np.clip(new, lo, hi) - th, 0.0)
-        return dc
+    def objective(self, problem, options):
+        return FilterErrorObjective(problem, options)

@@ -1,0 +1,374 @@
+"""The objective contract and the drivers every method shares (docs/plugins.md).
+
+A method declares an :class:`Objective` — the cost on the driver's vector x = [θ; extra]
+(extra: e.g. each maneuver's initial state), its gradient, optionally a curvature — and
+``idbench`` drives it:
+
+* :func:`drive` with ``driver="quasi-newton"``: the paper's rank-two (BFGS) update
+  (eq. 10, App. B; :func:`idbench.optimize.quasi_newton`), CRB from the final BFGS matrix
+  (eq. 36) or from the Hessian by central differences of the exact gradient;
+* ``driver="gauss-newton"``: θ ← θ + α d, d = −M⁻¹∇J with the declared curvature M (the
+  information matrix of eq. 14, or an exact Hessian), inside the bounds (active set), α
+  halved from 1 while the cost does not fall; CRB = sqrt(diag(M⁻¹)) at the answer.
+
+Both stop by :func:`idbench.optimize.converged_by` (the paper's four-digit rule when ``tol``
+is None), record the trace, count passes through the data (measured on ``problem.passes``,
+not computed from a formula) and build the :class:`~idbench.result.FitResult`
+(:func:`build_result`, which a method with its own loop, like EM, uses too).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from .optimize import (converged_by, crb_from_information, hessian_by_differences,
+                       inverse_hessian_guess, max_step, quasi_newton)
+from .result import FitResult, Iteration
+
+MAX_HALVINGS = 30       # step halvings of the Gauss–Newton driver before giving up
+NUMERICAL_FAILURES = (LinAlgError, ValueError, FloatingPointError, ZeroDivisionError,
+                      OverflowError)
+
+
+class ObjectiveError(ArithmeticError):
+    """The objective cannot be computed at this point (unstable, singular, not finite)."""
+
+
+@dataclass
+class Point:
+    """The objective at one x: ``cost`` (reported, traced, tested by the stopping rule),
+    ``merit`` (compared by the step control; the cost unless the objective says otherwise),
+    ``gradient`` and ``curvature`` when evaluated, ``data`` private to the objective."""
+    x: np.ndarray
+    cost: float
+    gradient: np.ndarray | None = None
+    curvature: np.ndarray | None = None
+    data: object = None
+    merit: float | None = None
+
+    def __post_init__(self):
+        if self.merit is None:
+            self.merit = self.cost
+
+
+class Objective:
+    """What a method declares; ``idbench.driver.drive`` does the rest.
+
+    Subclasses implement :meth:`trial` (the cost alone, for step control) and
+    :meth:`evaluate` (cost, gradient and — when ``curvature`` is not "none" — the
+    curvature), and may add parameters beyond θ (``extra_names``, :meth:`extra_start`).
+    Raise :class:`ObjectiveError` (or a numerical error) where the objective cannot be
+    computed: a trial point there counts as a rise.
+    """
+    curvature = "none"           # "gauss-newton" (an information matrix) | "hessian" | "none"
+    curvature_label = ""         # how the CRB is described in results (crb_method)
+    cost_floor = None            # a known lower bound of the cost (0 for a sum of squares)
+    accept_ties = False          # step control accepts a trial with an equal merit
+
+    def __init__(self, problem, options):
+        self.problem = problem
+        self.options = options
+        self.p = problem.model.p
+
+    # -- layout of x ------------------------------------------------------------------
+    extra_names: tuple = ()
+
+    def extra_start(self):
+        return np.zeros(0)
+
+    @property
+    def size(self):
+        return self.p + len(self.extra_names)
+
+    def start(self):
+        return np.concatenate([self.problem.model.theta0, self.extra_start()])
+
+    def full(self, x):
+        """x from θ alone (extra at their start values) or from the full vector."""
+        x = np.asarray(x, dtype=float)
+        if x.size == self.size:
+            return x.copy()
+        return np.concatenate([x, self.extra_start()])
+
+    def bounds(self):
+        lo, hi = self.problem.bounds()
+        extra = np.full(self.size - self.p, np.inf)
+        return np.concatenate([lo, -extra]), np.concatenate([hi, extra])
+
+    # -- what a method writes ---------------------------------------------------------
+    def trial(self, x):
+        """The cost at x (a :class:`Point` without gradient)."""
+        raise NotImplementedError
+
+    def evaluate(self, x_or_point, curvature=True):
+        """Cost, gradient (and, when asked, the declared curvature) at x, reusing a trial
+        Point's data if given."""
+        raise NotImplementedError
+
+    def initial_states(self, point):
+        """x̂_0 of every maneuver at the answer (may be empty)."""
+        return ()
+
+    # -- Gauss–Newton hooks (defaults: d = −M⁻¹g inside the bounds) -------------------
+    def direction(self, point, lo, hi):
+        return active_set_direction(point.curvature, point.gradient, point.x, lo, hi, self.p)
+
+    def predicted(self, point, d):
+        """Decrease the local model predicts along d: −(∇Jᵀd + ½dᵀMd) (≥ 0)."""
+        g, M = point.gradient, point.curvature
+        return max(-(float(g @ d) + 0.5 * float(d @ M @ d)), 0.0)
+
+    def stop_guard(self, point, d):
+        """The predicted decrease that must also pass the stopping rule."""
+        return self.predicted(point, d)
+
+    def step(self, point, d, alpha):
+        """The trial point θ + αd (an objective with states may move them too)."""
+        return self.trial(point.x + alpha * d)
+
+
+def safely(func, *args):
+    """func(*args), or None where the objective cannot be computed there."""
+    try:
+        return func(*args)
+    except (ObjectiveError,) + NUMERICAL_FAILURES:
+        return None
+
+
+def spd_solve(M, B):
+    """M⁻¹B for a symmetric positive definite M by Cholesky (LinAlgError otherwise)."""
+    return cho_solve(cho_factor(M), B)
+
+
+def spd_inverse(M):
+    """M⁻¹ of a symmetric positive definite M by Cholesky, symmetrized."""
+    out = spd_solve(M, np.eye(M.shape[0]))
+    return 0.5 * (out + out.T)
+
+
+def damped_direction(M, g, free):
+    """d = −M⁻¹g on the free parameters (Cholesky; a little Levenberg damping if M is
+    singular there), 0 on the others."""
+    d = np.zeros(g.size)
+    if not free.any():
+        return d
+    Mf = M[np.ix_(free, free)]
+    scale = max(float(np.max(np.abs(np.diag(Mf)), initial=0.0)), 1e-300)
+    for lam in (0.0, 1e-12, 1e-9, 1e-6, 1e-3, 1.0):
+        try:
+            d[free] = -spd_solve(Mf + lam * scale * np.eye(Mf.shape[0]), g[free])
+            return d
+        except LinAlgError:
+            continue
+    d[free] = -g[free] / scale
+    return d
+
+
+def active_set_direction(M, g, x, lo, hi, p):
+    """Gauss–Newton direction inside the bounds: a parameter whose step would leave
+    [lower, upper] is moved to its bound and held there, the others re-solved given that
+    move, until the full step is feasible (so x + αd is feasible for every α ∈ [0, 1])."""
+    size = g.size
+    th = x[:p]
+    fixed = np.zeros(size, bool)
+    dc = np.zeros(size)
+    for _ in range(p + 1):
+        d = damped_direction(M, g + M @ dc, ~fixed) + dc
+        new = th + d[:p]
+        viol = np.zeros(size, bool)
+        viol[:p] = ~fixed[:p] & ((new < lo[:p]) | (new > hi[:p]))
+        if not viol.any():
+            return d
+        fixed |= viol
+        dc[:p] = np.where(fixed[:p], np.clip(new, lo[:p], hi[:p]) - th, 0.0)
+    return dc
+
+
+def _stop_message(tol):
+    return ("J unchanged in four significant digits" if tol is None
+            else f"relative change of J below tol = {tol:g}")
+
+
+def _total(passes):
+    return sum(passes.values())
+
+
+@dataclass
+class Run:
+    """What a driver leaves for :func:`build_result`."""
+    point: Point | None
+    x: np.ndarray
+    converged: bool
+    iterations: int
+    trace: list
+    message: str
+    gradient_passes: int
+    crb: np.ndarray | None = None
+    crb_method: str = ""
+
+
+def gauss_newton(objective, max_iter, tol):
+    """The Gauss–Newton / Newton driver with step halving (module docstring)."""
+    problem, p = objective.problem, objective.p
+    lo, hi = objective.bounds()
+    x = objective.start()
+    before = _total(problem.passes)
+    try:
+        point = objective.evaluate(x)
+    except (ObjectiveError,) + NUMERICAL_FAILURES as exc:
+        trace = [Iteration(0, math.inf, x[:p].copy(), np.full(p, np.nan))]
+        return Run(None, x, False, 0, trace, f"cannot evaluate at the start values: {exc}",
+                   _total(problem.passes) - before)
+    gradient_passes = _total(problem.passes) - before
+    trace = [Iteration(0, point.cost, point.x[:p].copy(), point.gradient[:p].copy())]
+    it, converged = 0, False
+    message = f"reached max_iter = {max_iter}"
+    d = objective.direction(point, lo, hi)
+    while it < max_iter:
+        predicted = objective.predicted(point, d)
+        alpha = min(1.0, max_step(point.x[:p], d[:p], lo[:p], hi[:p]))
+        before = _total(problem.passes)
+        trial, tried = None, 0
+        for _ in range(MAX_HALVINGS):
+            if not alpha > 0:
+                break
+            tried += 1
+            cand = safely(objective.step, point, d, alpha)
+            if cand is not None and (cand.merit < point.merit or objective.accept_ties
+                                     and cand.merit == point.merit):
+                trial = cand
+                break
+            alpha *= 0.5
+        if trial is None:
+            converged = (converged_by(point.merit, point.merit - predicted, tol)
+                         or predicted <= 1e-12 * abs(point.merit))
+            message = ("no lower cost along the Gauss–Newton step, which predicts no "
+                       "further decrease" if converged else "step halving found no lower cost")
+            break
+        before_eval = _total(problem.passes)
+        try:
+            new = objective.evaluate(trial)
+        except (ObjectiveError,) + NUMERICAL_FAILURES as exc:
+            message = f"gradient cannot be computed at iteration {it + 1}: {exc}"
+            break
+        if it == 0:   # one trial point and its gradient: what an iteration costs at least
+            gradient_passes = (_total(problem.passes) - before_eval
+                               + (before_eval - before) // tried)
+        it += 1
+        d_new = objective.direction(new, lo, hi)
+        trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
+        done = converged_by(point.cost, new.cost, tol, predicted=objective.stop_guard(new, d_new))
+        point, d = new, d_new
+        if done:
+            converged, message = True, _stop_message(tol)
+            break
+    if converged and not np.all(np.isfinite(point.x)):
+        converged, message = False, "non-finite estimates"
+    return Run(point, point.x, converged, it, trace, message, gradient_passes)
+
+
+def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="identity"):
+    """The paper's rank-two quasi-Newton driver on an objective (module docstring)."""
+    problem = objective.problem
+    last = {}
+    measured = []      # passes of the first cost-and-gradient evaluation
+
+    def evaluate(x):  # keeps the latest points: the answer's data without an extra pass
+        before = _total(problem.passes)
+        try:
+            pt = objective.evaluate(x)
+        except (ObjectiveError,) + NUMERICAL_FAILURES:
+            return math.inf, None
+        finally:
+            if not measured:
+                measured.append(_total(problem.passes) - before)
+        if not math.isfinite(pt.cost):
+            return math.inf, None
+        if len(last) > 32:
+            last.pop(next(iter(last)))
+        last[x.tobytes()] = pt
+        return pt.cost, pt.gradient
+
+    def gradient_or_nan(x):  # for a finite-difference Hessian: passes counted as KIND_hessian
+        saved = dict(problem.passes)
+        pt = safely(objective.evaluate, x)
+        for kind in list(problem.passes):
+            extra = problem.passes[kind] - saved.get(kind, 0)
+            if extra and not kind.endswith("_hessian"):
+                problem.passes[kind] -= extra
+                problem.passes[kind + "_hessian"] += extra
+                if not problem.passes[kind]:
+                    del problem.passes[kind]
+        return pt.gradient if pt is not None else np.full(objective.size, np.nan)
+
+    H0 = None
+    x0 = objective.start()
+    if initial_hessian == "differences":
+        H0 = inverse_hessian_guess(hessian_by_differences(gradient_or_nan, x0))
+    qn = quasi_newton(evaluate, x0, max_iter, tol, bounds=objective.bounds(), H0=H0,
+                      cost_floor=objective.cost_floor)
+    point = last.get(qn.theta.tobytes()) or safely(objective.evaluate, qn.theta)
+    message = qn.message
+    if crb == "bfgs" and qn.updates == 0 and H0 is None:
+        bounds = np.full(objective.size, np.inf)   # H is still the identity: no bound
+        message += "; no rank-two update was made: CRB unknown (use crb=hessian)"
+    elif crb == "bfgs":
+        bounds = np.sqrt(np.clip(np.diag(qn.inverse_hessian), 0, None))
+        if qn.updates < objective.size and H0 is None:
+            message += (f"; BFGS matrix from {qn.updates} updates for "
+                        f"{objective.size} parameters: CRB rough (crb=hessian is exact)")
+    else:
+        bounds, ok = crb_from_information(hessian_by_differences(gradient_or_nan, qn.theta))
+        if not ok:
+            message += "; Hessian not positive definite: CRB infinite"
+    if point is None:
+        point = Point(qn.theta, qn.cost, qn.gradient)
+    return Run(point, qn.theta, qn.converged, qn.iterations, qn.trace, message,
+               measured[0], bounds,
+               "BFGS matrix (paper eq. 36)" if crb == "bfgs"
+               else "Hessian by central differences of the exact gradient")
+
+
+def curvature_crb(objective, point, message):
+    """sqrt(diag(M⁻¹)) of the declared curvature at the answer (inf if not positive definite)."""
+    if point is None or point.curvature is None:
+        return np.full(objective.size, math.inf), message
+    crb, ok = crb_from_information(point.curvature)
+    if not ok:
+        message += f"; {objective.curvature_label or 'curvature'} not positive definite: " \
+                   "CRB infinite"
+    return crb, message
+
+
+def build_result(method, objective, run, crb_method=None):
+    """The FitResult of a run: θ̂ (the first p entries of x), CRBs, trace, measured passes."""
+    problem, p = objective.problem, objective.p
+    crb, message = run.crb, run.message
+    if crb is None:
+        crb, message = curvature_crb(objective, run.point, message)
+    return FitResult(method=method.name, names=problem.model.names,
+                     estimates=np.array(run.x[:p], dtype=float), crb=np.asarray(crb)[:p],
+                     cost=run.point.cost if run.point is not None else math.inf,
+                     converged=run.converged, iterations=run.iterations,
+                     trace=tuple(run.trace), passes=dict(problem.passes),
+                     gradient_passes=int(run.gradient_passes),
+                     initial_states=(tuple(objective.initial_states(run.point))
+                                     if run.point is not None else ()),
+                     message=message, options=dict(objective.options),
+                     crb_method=crb_method or run.crb_method or objective.curvature_label)
+
+
+def drive(method, objective, options):
+    """Run ``method.driver`` on the objective and build the FitResult."""
+    if method.driver == "gauss-newton":
+        run = gauss_newton(objective, options["max_iter"], options["tol"])
+    elif method.driver == "quasi-newton":
+        run = quasi_newton_run(objective, options["max_iter"], options["tol"],
+                               crb=options.get("crb", "bfgs"),
+                               initial_hessian=options.get("initial_hessian", "identity"))
+    else:
+        raise ValueError(f"{method.name}: unknown driver {method.driver!r}")
+    return build_result(method, objective, run)
