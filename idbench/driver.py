@@ -22,8 +22,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import LinAlgError
 
+from .linalg import spd_solve
 from .optimize import (converged_by, crb_from_information, hessian_by_differences,
                        inverse_hessian_guess, max_step, quasi_newton)
 from .result import FitResult, Iteration
@@ -136,17 +137,6 @@ def safely(func, *args):
         return func(*args)
     except (ObjectiveError,) + NUMERICAL_FAILURES:
         return None
-
-
-def spd_solve(M, B):
-    """M⁻¹B for a symmetric positive definite M by Cholesky (LinAlgError otherwise)."""
-    return cho_solve(cho_factor(M), B)
-
-
-def spd_inverse(M):
-    """M⁻¹ of a symmetric positive definite M by Cholesky, symmetrized."""
-    out = spd_solve(M, np.eye(M.shape[0]))
-    return 0.5 * (out + out.T)
 
 
 def damped_direction(M, g, free):

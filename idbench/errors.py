@@ -1,4 +1,4 @@
-"""Errors that reach the user as one line (CONTRACT §3: exit status 2, no traceback)."""
+"""Errors that reach the user as one line (docs/cli.md: exit status 2, no traceback)."""
 
 
 class InputError(Exception):
@@ -16,7 +16,3 @@ class InputError(Exception):
     def line(self):
         where = f"{self.source}: {self.field}" if self.field else self.source
         return f"{where}: {self.message}"
-
-
-class DivergenceError(Exception):
-    """A run that left the region where the cost is finite and could not come back."""

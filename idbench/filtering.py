@@ -27,6 +27,7 @@ from numba import njit
 
 from .kernels import cholesky_inplace as _chol
 from .kernels import covariance_predict, joseph_update
+from .linalg import sym
 from scipy.linalg import (LinAlgError, cho_factor, cho_solve, solve_discrete_are,
                           solve_discrete_lyapunov, solve_triangular)
 
@@ -562,10 +563,6 @@ def whiten_tv(mask, e, S, de, dS, k0, eps, A):
 # -- Python side: steady-state gains and their derivatives (MATH §3) -----------------------
 
 
-def _sym(A):
-    return 0.5 * (A + np.swapaxes(A, -1, -2))
-
-
 @dataclass(frozen=True)
 class SteadyState:
     """Steady-state predictor-form filter (MATH §3): a-priori P, a-posteriori P_u = (I−KH)P,
@@ -583,7 +580,7 @@ def steady_gains(system):
     Raises FilterError when the DARE has no stabilizing solution or A_f is not stable.
     """
     Phi, H, R = system.Phi, system.H, system.R
-    GQG = _sym(system.Gamma_w @ system.Q @ system.Gamma_w.T)
+    GQG = sym(system.Gamma_w @ system.Q @ system.Gamma_w.T)
     try:
         with np.errstate(all="ignore"):
             P = solve_discrete_are(Phi.T, H.T, GQG, R)
@@ -591,14 +588,14 @@ def steady_gains(system):
         raise FilterError(f"the filter Riccati equation has no solution: {exc}") from None
     if not np.all(np.isfinite(P)):
         raise FilterError("the filter Riccati equation has no finite solution")
-    P = _sym(P)
-    Rbar = _sym(H @ P @ H.T + R)
+    P = sym(P)
+    Rbar = sym(H @ P @ H.T + R)
     try:
         c = cho_factor(Rbar)
     except LinAlgError:
         raise FilterError("innovation covariance not positive definite") from None
     K = cho_solve(c, H @ P).T
-    Pu = _sym(P - K @ H @ P)
+    Pu = sym(P - K @ H @ P)
     Af = Phi @ (np.eye(Phi.shape[0]) - K @ H)
     if not np.max(np.abs(np.linalg.eigvals(Af)), initial=0.0) < 1.0 - 1e-12:
         raise FilterError("the steady-state filter is not stable (Φ(I−KH) has |λ| ≥ 1)")
@@ -626,9 +623,9 @@ def steady_derivatives(ss, system, jac):
         dGQG = dGw @ Q @ Gw.T
         C = (dPhi @ Pu @ Phi.T - Phi @ (Pu @ dH.T @ K.T) @ Phi.T + dGQG)
         C = C + C.T
-        dP[i] = _sym(solve_discrete_lyapunov(ss.Af, C))
+        dP[i] = sym(solve_discrete_lyapunov(ss.Af, C))
         dHPH = dH @ P @ H.T
-        dRbar[i] = _sym(dHPH + dHPH.T + H @ dP[i] @ H.T)
+        dRbar[i] = sym(dHPH + dHPH.T + H @ dP[i] @ H.T)
     return dP, dRbar
 
 

@@ -321,5 +321,5 @@ def crb_from_information(M):
         c = cho_factor(M)
     except np.linalg.LinAlgError:
         return np.full(M.shape[0], math.inf), False
-    cov = cho_solve(c, np.eye(M.shape[0]))
+    cov = cho_solve(c, np.eye(M.shape[0]))   # diag(M⁻¹) from the factor already made
     return np.sqrt(np.clip(np.diag(cov), 0, None)), True

@@ -4,26 +4,29 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+
+from .linalg import spd_inverse
+from .smoother import Workspace
 
 
 class Problem:
     """θ-independent pieces shared by the methods: x̄_0, P_0⁻¹, the θ prior, the weights.
 
     ``passes`` counts passes through the data by kind; methods increment it, the harness
-    reads it.
+    reads it. ``workspace`` lends record-length arrays to the smoothing passes of this
+    problem (:class:`idbench.smoother.Workspace`).
     """
 
     def __init__(self, model, dataset):
         self.model = model
         self.dataset = dataset
-        n = model.n
         self.x0bar = model.x0
         self.x0_known = model.P0 is not None and not np.any(model.P0)
         self.P0inv = (None if model.P0 is None or self.x0_known else
-                      cho_solve(cho_factor(model.P0), np.eye(n)))
+                      spd_inverse(model.P0))
         self.prior_mean, self.prior_weight = model.prior()
         self.passes = Counter()
+        self.workspace = Workspace()
 
     def prior_term(self, theta):
         """½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) and its gradient (Θ diagonal, 0 weight without prior)."""

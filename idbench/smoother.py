@@ -1,14 +1,13 @@
 """The smoothing engine in Python: patterns, steady state, gradient matrices (MATH §2)."""
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from . import kernels
+from .linalg import spd_inverse, spd_solve, sym
 from .data import measurement_patterns as patterns  # noqa: F401  (re-exported)
 
 
@@ -49,7 +48,7 @@ def pattern_weights(R_bytes, m, mask_bytes, P):
     for p, sel in enumerate(masks):
         idx = np.flatnonzero(sel)
         if idx.size:
-            Rt[p][np.ix_(idx, idx)] = cho_solve(cho_factor(R[np.ix_(idx, idx)]), np.eye(idx.size))
+            Rt[p][np.ix_(idx, idx)] = spd_inverse(R[np.ix_(idx, idx)])
     Rt.setflags(write=False)
     return Rt
 
@@ -61,19 +60,18 @@ def _spd_inverse(A):
 
 @lru_cache(maxsize=64)
 def _spd_inverse_cached(raw, n):
-    A = np.frombuffer(raw).reshape(n, n)
-    out = cho_solve(cho_factor(A), np.eye(n))
-    out = 0.5 * (out + out.T)
+    out = spd_inverse(np.frombuffer(raw).reshape(n, n))
     out.setflags(write=False)
     return out
 
 
-def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
+def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspace=None):
     """Backward information filter + forward smoother of MATH §2 on one maneuver.
 
     ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
     freezes the gains where the backward Riccati recursion has converged (see
     :func:`backward_pass`): the same result to ~1e-13, at O(n²) per sample on long records.
+    ``workspace``: a :class:`Workspace` whose arrays the result may occupy (see there).
     """
     pat, masks = maneuver.patterns
     W, L, Rt = pattern_matrices(system.H, system.R, masks)
@@ -81,7 +79,7 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False):
     return smooth_arrays(system.Phi[None], system.Gamma_u, system.Gamma_w, system.H[None],
                          system.D, system.Q, W, L, Rt, pat, maneuver.u, maneuver.z,
                          x0bar, P0inv, steady=steady, x0_known=x0_known,
-                         full=int(full[0]) if full.size else -2)
+                         full=int(full[0]) if full.size else -2, workspace=workspace)
 
 
 @dataclass(frozen=True)
@@ -115,37 +113,31 @@ class BackwardPass:
         return int(np.count_nonzero(self.slot >= 0))
 
 
-class _Buffers:
-    """Record-length arrays kept between calls, one per role, handed out again only when
-    nothing else refers to them (reference count: the pool, the local name, the call).
+class Workspace:
+    """Record-length arrays that one caller lends to successive smoothing passes.
 
     Fresh arrays of a few MB are page-faulted in on first touch, which on long records
-    costs as much as the arithmetic; a fit evaluates the same record hundreds of times.
-    At most one array per role is kept (the latest size): :func:`release_buffers`.
+    costs as much as the arithmetic (measured on the 12-state BO-105 model, one steady pass
+    with all gradients: 28.5 ms with a workspace against 36.2 ms without at N = 10⁵; 215 vs
+    235 ms exact). A :class:`Smoothed` computed with a workspace holds views into it and is
+    valid until the next pass with the same workspace; without one (``None``) every pass
+    allocates its own arrays. One array is kept per role and shape.
     """
 
     def __init__(self):
         self._held = {}
 
     def take(self, role, shape, dtype=float):
-        arr = self._held.get(role)
-        if (arr is not None and arr.shape == shape and arr.dtype == dtype
-                and sys.getrefcount(arr) == 3):
-            return arr
-        arr = np.empty(shape, dtype=dtype)
-        self._held[role] = arr
+        key = (role, shape, np.dtype(dtype).str)
+        arr = self._held.get(key)
+        if arr is None:
+            arr = self._held[key] = np.empty(shape, dtype=dtype)
         return arr
 
-    def clear(self):
-        self._held.clear()
 
-
-_BUFFERS = _Buffers()
-
-
-def release_buffers():
-    """Drop the record-length arrays the time-invariant engine keeps for reuse."""
-    _BUFFERS.clear()
+def _take(workspace, role, shape, dtype=float):
+    return np.empty(shape, dtype=dtype) if workspace is None else workspace.take(role, shape,
+                                                                                 dtype)
 
 
 FREEZE_TOL = 1e-13      # relative change of S_{k|k} below which the gains are frozen
@@ -156,7 +148,7 @@ SHORT_RECORD = 128      # up to this length the plain loop kernels are faster (n
                         # set-up per chunk): the paper's 31-sample example lives here
 
 
-def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False):
+def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, workspace=None):
     """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n).
 
     ``steady``: freeze the gains once the backward Riccati recursion has converged (to
@@ -184,7 +176,7 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False):
             if used >= 0:
                 return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv)
             room = steps  # slow convergence or many gaps: keep every exact step
-    Y = _BUFFERS.take("y", (N, n))
+    Y = _take(workspace, "y", (N, n))
     srow = np.empty(N, dtype=np.int64)
     S0, Sinf = np.zeros((n, n)), np.zeros((n, n))
     FT, FSGu = np.zeros((n, n)), np.zeros((n, Gu.shape[1]))
@@ -211,13 +203,14 @@ def initial_state(bp, x0bar, P0inv, x0_known=False):
     A = bp.S0 + (P0inv if P0inv is not None else 0.0)
     b = bp.y0 + (P0inv @ x0bar if P0inv is not None else 0.0)
     try:
-        return cho_solve(cho_factor(0.5 * (A + A.T)), b)
+        return spd_solve(sym(A), b)
     except np.linalg.LinAlgError:
         raise np.linalg.LinAlgError("initial state not determined by the data (diffuse "
                                     "prior and S_{0|0} singular)") from None
 
 
-def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None):
+def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None,
+                 workspace=None):
     """Forward smoother from x̂_0; J* includes ½(x̂_0−x̄_0)ᵀP_0⁻¹(x̂_0−x̄_0) when P0inv given.
 
     Time invariant (``bp`` from the time-invariant backward pass): the recursion x̂_{k+1} =
@@ -233,9 +226,9 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
         raise ValueError("time-varying H needs a time-varying backward pass (Φ(k))")
     Phi, H = Phis[0], Hs[0]
     N, n, q, m, nu = z.shape[0], Phi.shape[0], Gw.shape[1], z.shape[1], u.shape[1]
-    X, LAM, R = _BUFFERS.take("x", (N, n)), _BUFFERS.take("lam", (N, n)), \
-        _BUFFERS.take("r", (N, m))
-    Wh = _BUFFERS.take("w", (max(N - 1, 0), q))
+    X, LAM, R = (_take(workspace, "x", (N, n)), _take(workspace, "lam", (N, n)),
+                 _take(workspace, "r", (N, m)))
+    Wh = _take(workspace, "w", (max(N - 1, 0), q))
     UT = np.zeros((nu, n + m))         # u_k [((I − ΓwK_B)Γu)ᵀ | Dᵀ]
     UT[:, n:] = D.T
     XT = np.zeros((n, m + n))          # x̂_k [Hᵀ | S∞]
@@ -281,13 +274,14 @@ def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0i
 
 
 def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
-                  x0_known=False, full=-2):
+                  x0_known=False, full=-2, workspace=None):
     """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother).
     ``full`` is the index of the all-outputs pattern (−2: none; nothing freezes)."""
-    bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=steady)
+    bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=steady,
+                       workspace=workspace)
     x0 = initial_state(bp, x0bar, P0inv, x0_known)
     return forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
-                        x0bar=x0bar, P0inv=None if x0_known else P0inv)
+                        x0bar=x0bar, P0inv=None if x0_known else P0inv, workspace=workspace)
 
 
 def gradient_matrices(sm, u):

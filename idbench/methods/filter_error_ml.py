@@ -63,6 +63,7 @@ from scipy.linalg import LinAlgError
 from idbench import filtering as flt
 from idbench.errors import InputError
 from idbench.driver import Objective, ObjectiveError, Point
+from idbench.linalg import sym
 from idbench.method import Method, Option
 from idbench.smoother import patterns
 
@@ -163,7 +164,7 @@ def _estimate_rbar(setup, recs):
         count += alpha * v.shape[0]
     if not count > 0:
         raise flt.FilterError("no fully measured sample to estimate R̄ by eq. 13")
-    return flt._sym(acc / count)
+    return sym(acc / count)
 
 
 def filter_pass(problem, setup, phi):
@@ -351,7 +352,7 @@ def sensitivities(problem, setup, nom, want_info=True):
             M[np.ix_(blk, blk)] += alpha * setup.x0_prior
     if not np.all(np.isfinite(g)):
         raise flt.FilterError("gradient not finite")
-    return g, flt._sym(M)
+    return g, sym(M)
 
 
 def _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys, pK, dsys, dK, step,

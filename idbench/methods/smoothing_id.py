@@ -24,10 +24,10 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
         total = None
         for man, alpha in zip(problem.dataset.maneuvers, problem.dataset.weights):
             sm = smooth(system, man, problem.x0bar, problem.P0inv, steady=steady,
-                        x0_known=problem.x0_known)
+                        x0_known=problem.x0_known, workspace=problem.workspace)
             problem.passes[kind] += 1
             if keep is not None:
-                keep.append(sm.x[0])
+                keep.append(sm.x[0].copy())   # sm lives in the workspace: copy
             G = gradient_matrices(sm, man.u)
             J += alpha * sm.cost
             total = ({k: alpha * v for k, v in G.items()} if total is None else
