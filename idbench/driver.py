@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import LinAlgError
 
+from .errors import InputError
 from .linalg import spd_solve
 from .optimize import (converged_by, crb_from_information, hessian_by_differences,
                        inverse_hessian_guess, max_step, quasi_newton)
@@ -129,6 +130,15 @@ class Objective:
     def step(self, point, d, alpha):
         """The trial point θ + αd (an objective with states may move them too)."""
         return self.trial(point.x + alpha * d)
+
+
+def refuse_noise_parameters(problem, method, why):
+    """InputError naming the first parameter that enters Q or R, for a method whose cost
+    cannot estimate noise covariances."""
+    names = problem.model.noise_parameters
+    if names:
+        raise InputError(problem.model.source, f"parameters.{names[0]}",
+                         f"enters the noise covariances; {method} cannot estimate it: {why}")
 
 
 def safely(func, *args):

@@ -713,20 +713,3 @@ def run_tv_filter(system, mask, u, z, x0, P0):
     if not ok:
         raise FilterError("innovation covariance not positive definite")
     return e, S, quad, logdet
-
-
-def run_tv_sensitivity(system, dsys, mask, u, z, x0, P0, dx0=None):
-    """:func:`tv_sensitivity` over the record for one parameter: returns (∂e, ∂Σ)."""
-    N, m = z.shape
-    n = system.Phi.shape[0]
-    de, dS = np.empty((N, m)), np.empty((N, m, m))
-    dcov = bool(np.any(dsys["Phi"]) or np.any(dsys["Gamma_w"]) or np.any(dsys["H"]))
-    dx = np.zeros(n) if dx0 is None else np.array(dx0, dtype=float)
-    ok = tv_sensitivity(system.Phi, system.Gamma_u, system.Gamma_w, system.H, system.D,
-                        system.Q, system.R, dsys["Phi"], dsys["Gamma_u"], dsys["Gamma_w"],
-                        dsys["H"], dsys["D"], dcov, mask, u, z, 0, N,
-                        np.array(x0, dtype=float), np.array(P0, dtype=float), dx,
-                        np.zeros((n, n)), de, dS)
-    if not ok:
-        raise FilterError("innovation covariance not positive definite")
-    return de, dS

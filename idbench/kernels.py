@@ -866,6 +866,13 @@ def backward_filter(Phi, Gu, Gw, Qinv, W, L, D, pat, full, z, u, freeze_tol, eve
     return used, nck, any_frozen
 
 
+# How forward_states weighs the residuals, r_k = R̃ ν_k (module-level constants are frozen
+# into the compiled kernel)
+WEIGHT_DENSE = 0          # every sample has the same pattern; R̃ = Rt[0], dense
+WEIGHT_DIAGONAL = 1       # the same pattern, R̃ diagonal: r_k = rdiag ∘ ν_k
+WEIGHT_PER_PATTERN = 2    # samples differ in their measured outputs: R̃ = Rt[pat[k]]
+
+
 @njit(cache=True)
 def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, slot, srow,
                    frozen, Y, z, u, x0, chunk, X, LAM, R):
@@ -874,8 +881,9 @@ def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, 
         x̂_{k+1} = A_s x̂_k + g_k on frozen steps (slot[k] = −1),  A_s = (I − ΓwK_B)Φ,
                   g_k = (I − ΓwK_B)Γu u_k + ΓwK_w y_{k+1|k+1};
         x̂_{k+1} = Φx̂_k + Γu u_k + Γwŵ_k,  ŵ_k = w_B(k) − K_B(k)(Φx̂_k + Γu u_k) (exact steps);
-        ν_k = z_k − Hx̂_k − Du_k,   r_k = R̃_p ν_k   (``rmode`` 0: one pattern, dense R̃ = Rt[0];
-                  1: one pattern, diagonal R̃ = diag(rdiag); 2: per-sample pattern);
+        ν_k = z_k − Hx̂_k − Du_k,   r_k = R̃_p ν_k   (``rmode`` WEIGHT_DENSE: one pattern,
+                  dense R̃ = Rt[0]; WEIGHT_DIAGONAL: one pattern, R̃ = diag(rdiag);
+                  WEIGHT_PER_PATTERN: the pattern of each sample);
         λ_k = S∞x̂_k − y_{k|k}   (right where srow[k] = −1; :func:`multipliers_gradient`
                   overwrites the other rows).
 
@@ -950,13 +958,13 @@ def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, 
             k = k0 + r_
             for i in range(m):
                 e[i] = z[k, i] - cx[r_, i] - cu[r_, n + i]
-            if rmode == 0:
+            if rmode == WEIGHT_DENSE:
                 for i in range(m):
                     s = 0.0
                     for j in range(m):
                         s += Rt[0, i, j] * e[j]
                     R[k, i] = s
-            elif rmode == 1:
+            elif rmode == WEIGHT_DIAGONAL:
                 for i in range(m):
                     R[k, i] = rdiag[i] * e[i]
             else:

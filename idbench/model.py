@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import expm, expm_frechet
 
-from .errors import InputError
+from .errors import EvaluationError, InputError
 from .expr import Expr, ExprError
 
 DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 CONTINUOUS = ("A", "B", "B_w", "H", "D")
+NOISE = ("Q", "R")        # noise covariances: numbers or expressions in θ (noise parameters)
 TOP_KEYS = {"name", "description", "time", "dt", "states", "inputs", "outputs", "noises",
             "matrices", "noise", "initial_state", "parameters", "simulation", "variants",
             "bench"}
@@ -110,12 +111,25 @@ class Model:
     P0: np.ndarray | None            # None: diffuse (P0^{-1} = 0); all zeros: x0 known
     parameters: tuple
     source: str = "<model>"
+    # Q or R whose entries are expressions of θ (noise parameters), as _Matrix; a covariance
+    # not listed here is the constant field Q or R (for those listed, Q and R hold the value
+    # at the start values)
+    noise: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants, bench
     # derived data (the parsed structure, the latest evaluation): never passed to __init__,
     # so dataclasses.replace(model, ...) starts from an empty cache and cannot go stale
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     # -- sizes and θ ---------------------------------------------------------------
+    @property
+    def noise_parameters(self):
+        """Names of the parameters that enter Q or R (the noise parameters), in θ order."""
+        used = set()
+        for mat in self.noise.values():
+            for _, _, ex in mat.entries:
+                used |= ex.names
+        return tuple(n for n in self.names if n in used)
+
     @property
     def n(self):
         return len(self.states)
@@ -158,10 +172,11 @@ class Model:
             return st
         from .expr import affine_form
         index = {name: i for i, name in enumerate(self.names)}
-        keys, offsets, const = tuple(self.matrices), {}, []
+        mats = {**self.matrices, **self.noise}
+        keys, offsets, const = tuple(mats), {}, []
         aff_pos, aff_par, aff_coef, general, offset = [], [], [], [], 0
         for key in keys:
-            mat = self.matrices[key]
+            mat = mats[key]
             offsets[key] = (offset, mat.constant.size, mat.constant.shape)
             flat = mat.constant.ravel().copy()
             cols = mat.constant.shape[1]
@@ -205,8 +220,8 @@ class Model:
                 try:
                     v, g = ex.evaluate(values)
                 except ExprError as exc:
-                    raise InputError(self.source, f"matrices.{key}",
-                                     f"{exc} at θ = {values}") from None
+                    raise EvaluationError(self.source, _field(key),
+                                          f"{exc} at θ = {_short(values)}") from None
                 flat[p_] = v
                 for name, d in g.items():
                     gp.append(p_)
@@ -226,7 +241,13 @@ class Model:
                     "H": mats["H"], "D": mats["D"]}
         else:
             disc = mats
-        system = System(*(np.ascontiguousarray(disc[k]) for k in DISCRETE), self.Q, self.R)
+        noise = {k: mats[k] if k in self.noise else getattr(self, k) for k in NOISE}
+        for key in self.noise:
+            if not _positive_definite(noise[key]):
+                raise EvaluationError(self.source, _field(key), "not positive definite at "
+                                      f"θ = {_short(dict(zip(self.names, theta)))}")
+        system = System(*(np.ascontiguousarray(disc[k]) for k in DISCRETE), noise["Q"],
+                        noise["R"])
         ev = Evaluation(theta.copy(), mats, st["keys"], np.concatenate(pos),
                         np.concatenate(par), np.concatenate(dval), system, Mc)
         cache[0] = ev
@@ -242,8 +263,8 @@ class Model:
         return Mc * self.dt
 
     def system(self, theta, jacobians=False):
-        """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE,
-        dense (p, rows, cols).
+        """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE and
+        Q, R (zero unless they hold noise parameters), dense (p, rows, cols).
 
         Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (MATH §1); ∂/∂θ_i through
         ``expm_frechet(Mc, ∂Mc/∂θ_i)`` (p calls; only the ML and augmented methods need them).
@@ -261,16 +282,22 @@ class Model:
                 if np.any(dM):
                     dE[i] = expm_frechet(ev.Mc, dM, compute_expm=False)
             jacs = {"Phi": dE[:, :n, :n], "Gamma_u": dE[:, :n, n:n + nu],
-                    "Gamma_w": dE[:, :n, n + nu:], "H": jacs["H"], "D": jacs["D"]}
-        return ev.system, {k: jacs[k] for k in DISCRETE}
+                    "Gamma_w": dE[:, :n, n + nu:],
+                    **{k: jacs[k] for k in ("H", "D") + tuple(self.noise)}}
+        return ev.system, {k: jacs[k] if k in jacs else
+                           np.zeros((self.p,) + getattr(ev.system, k).shape)
+                           for k in DISCRETE + NOISE}
 
     def pull_back(self, theta, G):
-        """∂J/∂θ_i = Σ_X ⟨G_X, ∂X/∂θ_i⟩_F for the discrete gradient matrices G (MATH §2).
+        """∂J/∂θ_i = Σ_X ⟨G_X, ∂X/∂θ_i⟩_F for the discrete gradient matrices G (docs/methods.md
+        §2), X ∈ DISCRETE, and Q, R where they depend on θ (G_Q, G_R with dJ = ⟨G_Q, dQ⟩_F;
+        a key left out counts as zero).
 
         Continuous time: G_Mc = expm_frechet(Mcᵀ, G_E) (adjoint of the Fréchet derivative),
         then G_A = dt·G_Mc[:n, :n], G_B, G_Bw the next blocks — one call for all parameters.
         """
         ev = self.evaluate(theta)
+        G = {**{k: np.zeros(ev.values[k].shape) for k in self.noise}, **G}
         if self.time == "continuous":
             n, nu = self.n, len(self.inputs)
             GE = np.zeros_like(ev.Mc)
@@ -279,9 +306,30 @@ class Model:
             GE[:n, n + nu:] = G["Gamma_w"]
             L = expm_frechet(ev.Mc.T, GE, compute_expm=False) * self.dt
             G = {"A": L[:n, :n], "B": L[:n, n:n + nu], "B_w": L[:n, n + nu:],
-                 "H": G["H"], "D": G["D"]}
+                 **{k: G[k] for k in ("H", "D") + tuple(self.noise)}}
         flat = np.concatenate([np.asarray(G[k]).ravel() for k in ev.keys])
         return np.bincount(ev.par, weights=ev.dval * flat[ev.pos], minlength=self.p)
+
+
+def _field(key):
+    return f"noise.{key}" if key in NOISE else f"matrices.{key}"
+
+
+def _short(values, limit=80):
+    text = ", ".join(f"{k}={v:.6g}" for k, v in values.items())
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def _positive_definite(M):
+    if not M.size:
+        return True
+    if not np.allclose(M, M.T, rtol=1e-12, atol=1e-14) or not np.all(np.isfinite(M)):
+        return False
+    try:
+        np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 # -- loading ---------------------------------------------------------------------------
@@ -328,6 +376,31 @@ def _numeric_matrix(src, fld, value, rows, cols, symmetric_pd=False, allow_diffu
             np.linalg.cholesky(mat)
         except np.linalg.LinAlgError:
             raise InputError(src, fld, "must be positive definite") from None
+    return mat
+
+
+def _noise_matrix(src, fld, value, rows):
+    """A noise covariance: numbers (symmetric positive definite, checked here) or expressions
+    in the parameters (symmetric structure checked here, positive definiteness at every θ by
+    :meth:`Model.evaluate`); ``{ diag = [...] }`` for a diagonal one."""
+    if isinstance(value, dict):
+        if set(value) != {"diag"}:
+            raise InputError(src, fld, "a table here must be { diag = [...] }")
+        diag = value["diag"]
+        if not isinstance(diag, list) or len(diag) != rows:
+            raise InputError(src, fld, f"diag must list {rows} entries")
+        value = [[diag[i] if i == j else 0.0 for j in range(rows)] for i in range(rows)]
+    mat = _expr_matrix(src, fld, value, rows, rows)
+    if not mat.entries:
+        _numeric_matrix(src, fld, mat.constant.tolist(), rows, rows, symmetric_pd=True)
+        return mat
+    text = {(r, c): ex.text for r, c, ex in mat.entries}
+    for r in range(rows):
+        for c in range(r):
+            if text.get((r, c)) != text.get((c, r)) or (
+                    (r, c) not in text and mat.constant[r, c] != mat.constant[c, r]):
+                raise InputError(src, f"{fld}[{r}][{c}]", "must equal its transposed entry "
+                                 "(a covariance is symmetric)")
     return mat
 
 
@@ -423,11 +496,14 @@ def model_from_dict(doc, source="<model>"):
         raise InputError(src, "noise", "must be a table with Q and R")
     if nq and "Q" not in noise:
         raise InputError(src, "noise.Q", "required when noises are declared")
-    Q = (_numeric_matrix(src, "noise.Q", noise["Q"], nq, nq, symmetric_pd=True)
-         if nq else np.zeros((0, 0)))
     if "R" not in noise:
         raise InputError(src, "noise.R", "missing")
-    R = _numeric_matrix(src, "noise.R", noise["R"], m, m, symmetric_pd=True)
+    covariances = {"R": _noise_matrix(src, "noise.R", noise["R"], m)}
+    if nq:
+        covariances["Q"] = _noise_matrix(src, "noise.Q", noise["Q"], nq)
+    Q = covariances["Q"].constant if nq else np.zeros((0, 0))
+    R = covariances["R"].constant
+    noise_exprs = {k: v for k, v in covariances.items() if v.entries}
 
     init = doc.get("initial_state", {})
     if not isinstance(init, dict) or set(init) - {"mean", "covariance"}:
@@ -449,11 +525,11 @@ def model_from_dict(doc, source="<model>"):
         raise InputError(src, "parameters", "at least one parameter is needed")
     declared = {par.name for par in parameters}
     used = set()
-    for key, mat in matrices.items():
+    for key, mat in {**matrices, **noise_exprs}.items():
         for r, c, ex in mat.entries:
             missing = ex.names - declared
             if missing:
-                raise InputError(src, f"matrices.{key}[{r}][{c}]",
+                raise InputError(src, f"{_field(key)}[{r}][{c}]",
                                  f"parameter {sorted(missing)[0]!r} is not declared")
             used |= ex.names
     if declared - used:
@@ -461,14 +537,20 @@ def model_from_dict(doc, source="<model>"):
                          "declared but used in no matrix")
     model = Model(name=str(name), time=time, dt=dt, states=states, inputs=inputs,
                   outputs=outputs, noises=noises, matrices=matrices, Q=Q, R=R, x0=x0, P0=P0,
-                  parameters=parameters, source=src,
+                  parameters=parameters, source=src, noise=noise_exprs,
                   extra={k: doc[k] for k in ("simulation", "variants") if k in doc})
-    ev = model.evaluate(model.theta0)  # expressions must evaluate, finitely, at the start
+    try:      # expressions must evaluate, finitely, at the start; noise covariances PD
+        ev = model.evaluate(model.theta0)
+    except EvaluationError as exc:
+        raise InputError(exc.source, exc.field, exc.message.replace(" at θ =", " at the start "
+                                                                   "values θ =")) from None
     for key, value in ev.values.items():
         bad = np.argwhere(~np.isfinite(value))
         if bad.size:
             r, c = bad[0]
-            raise InputError(src, f"matrices.{key}[{r}][{c}]", "not finite at the start values")
+            raise InputError(src, f"{_field(key)}[{r}][{c}]", "not finite at the start values")
+    if noise_exprs:
+        model = replace(model, Q=ev.system.Q.copy(), R=ev.system.R.copy())
     return model
 
 

@@ -244,7 +244,8 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
         UT[:, :n] = Gu.T
     single = Rt.shape[0] == 1 and (pat.size == 0 or pat.min() >= 0)
     rdiag = np.ascontiguousarray(np.diag(Rt[0]))
-    rmode = (1 if not np.any(Rt[0] - np.diag(rdiag)) else 0) if single else 2
+    rmode = (kernels.WEIGHT_PER_PATTERN if not single else kernels.WEIGHT_DIAGONAL
+             if not np.any(Rt[0] - np.diag(rdiag)) else kernels.WEIGHT_DENSE)
     cost = kernels.forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, bp.KB,
                                   bp.wB, bp.slot, bp.srow, bp.frozen, bp.Y, z, u,
                                   np.asarray(x0, dtype=float), CHUNK, X, LAM, R)

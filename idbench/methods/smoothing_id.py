@@ -8,7 +8,7 @@ driver ``quasi-newton`` (idbench.driver), which also gives the CRB: the final BF
 """
 import numpy as np
 
-from idbench.driver import Objective, ObjectiveError, Point
+from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.method import Method, Option
 from idbench.smoother import gradient_matrices, smooth
 
@@ -40,12 +40,17 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     return J, grad
 
 
+NO_MINIMUM_IN_NOISE = ("J* has no minimum in the noise covariances (J* → 0 as Q → ∞); use "
+                      "smoothing-ml or filter-error-ml, which maximize the likelihood")
+
+
 class SmoothingObjective(Objective):
     """J_T(θ) and its envelope-theorem gradient; x̂_0 of every maneuver kept with the point."""
     cost_floor = 0.0          # J_T is a sum of squares: Polyak's first step
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
+        refuse_noise_parameters(problem, "smoothing-id", NO_MINIMUM_IN_NOISE)
         self.steady = options["steady_state"]
 
     def evaluate(self, x, curvature=True):

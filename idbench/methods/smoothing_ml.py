@@ -1,0 +1,77 @@
+"""Exact maximum likelihood from one smoothing pass (docs/methods.md §7).
+
+The paper's J* is the joint MAP of the states and θ; its minimizer is not consistent. The
+exact negative log-likelihood of the measurements adds the log-determinant of the
+smoother's own information matrix AᵀA, which the backward information filter factors:
+
+    NLL(θ) = J*(θ) + ½ ln|AᵀA| − ½ ln|P_0⁻¹| + ½(N−1) ln|Q| + ½ Σ_{k∈M} ln|R_s(k)|
+             + ½ (number of scalar measurements) ln 2π,
+    ln|AᵀA| = Σ_{k=1}^{N−1} ln|C_k| + ln|S_{0|0} + P_0⁻¹|,   C_k = Q⁻¹ + ΓwᵀS_{k|k}Γw,
+
+per maneuver (a diffuse P_0 gives the diffuse likelihood), J_T = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) +
+Σ_j α_j NLL_j. Its gradient for all parameters: J*'s envelope gradient (paper eq. 7) plus
+the adjoint of the backward Riccati recursion of S_{k|k} and its pivots (one reverse sweep
+over n×n matrices; in steady state one adjoint Lyapunov equation), pulled back to θ
+through the same matrix derivatives (idbench.likelihood). Noise covariances may hold
+parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exact too.
+
+Driver: the shared quasi-Newton (rank-two update, as smoothing-id); CRB from the Hessian
+of the NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per
+maneuver, counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
+Passes: ``smoother`` += 1 per maneuver per evaluation (the log-determinant sweep rides
+on the same backward recursion and is not a pass through the data: it does not read z).
+"""
+import numpy as np
+
+from idbench.driver import Objective, ObjectiveError, Point
+from idbench.likelihood import dataset_nll
+from idbench.method import Method, Option
+
+
+class LikelihoodObjective(Objective):
+    """J_T(θ) = prior + Σ_j α_j NLL_j(θ) and its exact gradient; x̂_0 kept with the point."""
+
+    def __init__(self, problem, options):
+        super().__init__(problem, options)
+        self.steady = options["steady_state"]
+
+    def evaluate(self, x, curvature=True):
+        x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
+        pr = self.problem
+        J, g = pr.prior_term(x)
+        x0s = []
+        try:
+            nll, grad = dataset_nll(pr.model, x, pr.dataset, pr.x0bar, pr.P0inv, pr.x0_known,
+                                    self.steady, keep=x0s, workspace=pr.workspace)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            raise ObjectiveError(f"likelihood cannot be computed: {exc}") from None
+        pr.passes["smoother"] += len(pr.dataset.maneuvers)
+        J += nll
+        if not np.isfinite(J) or not np.all(np.isfinite(grad)):
+            raise ObjectiveError("likelihood not finite")
+        return Point(x, float(J), g + grad, data=tuple(x0s))
+
+    trial = evaluate
+
+    def initial_states(self, point):
+        return point.data
+
+
+class SmoothingML(Method):
+    name = "smoothing-ml"
+    summary = ("exact maximum likelihood from one smoothing pass: J* + the log-determinant "
+               "of the smoother's information; all gradients from one pass; noise parameters")
+    driver = "quasi-newton"
+    options = {
+        "steady_state": Option(bool, False, "freeze the smoother's gains once the backward "
+                               "Riccati recursion has converged (exact to 1e-13)"),
+        "crb": Option(str, "hessian", "Cramér–Rao bound from the Hessian of the NLL by central "
+                      "differences of the exact gradient, or from the final BFGS matrix "
+                      "(approximate)", ("hessian", "bfgs")),
+        "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
+                                  "or the inverse Hessian by central differences at the start",
+                                  ("identity", "differences")),
+    }
+
+    def objective(self, problem, options):
+        return LikelihoodObjective(problem, options)
