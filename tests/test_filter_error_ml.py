@@ -7,12 +7,12 @@ exact Fisher information of the paper's scalar design (MATH §5).
 """
 import json
 import math
-import sys
 
 import numpy as np
 import pytest
 from scipy.optimize import minimize
 
+from idbench import filter_ml
 from idbench import filtering as flt
 from idbench.cli import main
 from idbench.data import Dataset, make_maneuver
@@ -22,7 +22,7 @@ from idbench.problem import Problem
 from idbench.simulate import find_scenario, simulate_outputs
 
 METHOD = get_method("filter-error-ml")
-MODULE = sys.modules[type(METHOD).__module__]
+MODULE = filter_ml          # the engine of the method: filter passes and sensitivities
 
 
 def options(**kw):
@@ -218,7 +218,7 @@ def test_information_is_independent_of_time_chunking(monkeypatch):
     for variant in ({"steady_state": True}, {"steady_state": False},
                     {"steady_state": False, "sensitivity": "analytic"}):
         st = MODULE.settings(options(**variant))
-        setup = MODULE._Setup(problem, st)
+        setup = MODULE.Setup(problem, st)
         nom = MODULE.filter_pass(problem, setup, model.theta0)
         g1, M1 = MODULE.sensitivities(problem, setup, nom)
         monkeypatch.setattr(MODULE, "CHUNK_DOUBLES", 150)   # chunks of a few samples
