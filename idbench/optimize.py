@@ -317,6 +317,8 @@ def inverse_hessian_guess(hess):
 def crb_from_information(M):
     """sqrt(diag(M⁻¹)) by Cholesky; inf where M is not positive definite (eq. 36)."""
     from scipy.linalg import cho_factor, cho_solve
+    if not np.all(np.isfinite(M)):       # e.g. a difference step outside a bound
+        return np.full(M.shape[0], math.inf), False
     try:
         c = cho_factor(M)
     except np.linalg.LinAlgError:

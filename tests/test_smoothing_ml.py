@@ -140,3 +140,14 @@ def test_a_noise_covariance_not_positive_definite_at_the_start_is_an_input_error
     with pytest.raises(InputError) as exc:
         model_from_dict(bad)
     assert exc.value.field == "noise.R" and "positive definite" in exc.value.message
+
+
+def test_filter_error_ml_with_perturbation_sensitivities_estimates_noise_parameters_too():
+    model = model_from_dict(scalar_noise_doc(400))
+    data = noise_data(model, 400, 3)
+    ml = fit("smoothing-ml", model, data)
+    fe = fit("filter-error-ml", model, data, sensitivity="perturbation")
+    assert np.all(np.abs(ml.estimates - fe.estimates) / ml.crb < 0.05)
+    with pytest.raises(InputError) as exc:      # analytic sensitivities hold Q, R fixed
+        fit("filter-error-ml", model, data, steady_state="true")
+    assert exc.value.field == "parameters.q" and "perturbation" in exc.value.message

@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from idbench.driver import Objective, ObjectiveError, Point
+from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.filter_ml import FAILURES, Setup, filter_pass, sensitivities, settings
 from idbench.method import Method, Option
 
@@ -71,6 +71,9 @@ class FilterErrorObjective(Objective):
         st = settings(options)
         options = dict(options, sensitivity="analytic" if st.analytic else "perturbation")
         super().__init__(problem, options)
+        if st.analytic:   # the analytic sensitivity filters hold Q and R fixed
+            refuse_noise_parameters(problem, "filter-error-ml with analytic sensitivities",
+                                    "use sensitivity=perturbation, or smoothing-ml")
         self.setup = Setup(problem, st)
         model = problem.model
         if st.x0_est:
