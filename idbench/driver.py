@@ -230,12 +230,10 @@ def gauss_newton(objective, max_iter, tol):
     while it < max_iter:
         predicted = objective.predicted(point, d)
         alpha = min(1.0, max_step(point.x[:p], d[:p], lo[:p], hi[:p]))
-        before = _total(problem.passes)
-        trial, tried = None, 0
+        trial = None
         for _ in range(MAX_HALVINGS):
             if not alpha > 0:
                 break
-            tried += 1
             cand = safely(objective.step, point, d, alpha)
             if cand is not None and (cand.merit < point.merit or objective.accept_ties
                                      and cand.merit == point.merit):
@@ -248,15 +246,11 @@ def gauss_newton(objective, max_iter, tol):
             message = ("no lower cost along the Gauss–Newton step, which predicts no "
                        "further decrease" if converged else "step halving found no lower cost")
             break
-        before_eval = _total(problem.passes)
         try:
             new = objective.evaluate(trial)
         except (ObjectiveError,) + NUMERICAL_FAILURES as exc:
             message = f"gradient cannot be computed at iteration {it + 1}: {exc}"
             break
-        if it == 0:   # one trial point and its gradient: what an iteration costs at least
-            gradient_passes = (_total(problem.passes) - before_eval
-                               + (before_eval - before) // tried)
         it += 1
         d_new = objective.direction(new, lo, hi)
         trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))

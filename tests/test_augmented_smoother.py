@@ -135,12 +135,12 @@ def test_trajectory_linearization_matches_pointwise_jacobians():
     model = model_from_dict(ct_doc())
     man = ct_maneuvers(model, [1], N=12)[0]
     problem = Problem(model, Dataset.of([man]))
-    eng = AUG._Engine(problem)
+    obj = AUG.AugmentedObjective(problem, get_method("augmented-smoother").parse_options({}))
     theta = model.theta0
     rng = np.random.default_rng(0)
     x, w = rng.normal(size=(12, 2)), rng.normal(size=(11, 1))
     system, jac = model.system(theta, jacobians=True)
-    lin = eng._linearize(system, jac, theta, eng.data[0], x, w)
+    lin = obj._linearize(system, jac, theta, obj.data[0], x, w)
     for k in (0, 5, 10):
         F, G, Hy = AUG.augmented_jacobians(model, np.concatenate([x[k], theta]), man.u[k], w[k])
         np.testing.assert_allclose(lin["Phis"][k], F, rtol=1e-12, atol=1e-14)
@@ -181,7 +181,9 @@ def test_two_maneuvers_same_theta_as_smoothing_id():
     ref, _ = fit("smoothing-id", model, ds, crb="hessian", **TIGHT)
     aug, problem = fit("augmented-smoother", model, ds, **TIGHT)
     assert_same_theta(aug, ref)
-    assert aug.gradient_passes == 2
+    # the first evaluation, measured: per maneuver the smoothed start, its propagation and
+    # one augmented pass
+    assert aug.gradient_passes == 3 * 2
     assert problem.passes["augmented_smoother"] == 2 * (aug.iterations + 1)
     # diffuse x_0 per maneuver, continuous time
     model = model_from_dict(ct_doc())
@@ -216,7 +218,7 @@ def test_scalar_iterations_paper_rule(capsys):
     np.testing.assert_array_equal(aug.trace[0].theta, model.theta0)
     np.testing.assert_array_equal(aug.trace[-1].theta, aug.estimates)
     assert problem.passes["augmented_smoother"] == aug.iterations + 1
-    assert aug.gradient_passes == 1
+    assert aug.gradient_passes == 3          # smoothed start, propagation, augmented pass
     assert np.all(np.isfinite(aug.estimates)) and np.all(np.isfinite(aug.crb))
 
 
@@ -256,23 +258,26 @@ def test_evaluate_one_augmented_pass_per_maneuver(nman):
 
 
 def test_step_control_backs_off_on_linalg_error(monkeypatch):
+    """A trial trajectory that cannot be computed counts as a rise: the driver halves α."""
+    from idbench.driver import gauss_newton
     model, ds = scalar()
-    eng = AUG._Engine(Problem(model, ds))
-    traj = eng.start(model.theta0, "smoothed")
-    res = eng.smooth_pass(traj)
-    point = eng.point
+    method = get_method("augmented-smoother")
+    obj = method.objective(Problem(model, ds), method.parse_options({}))
+    start = obj.evaluate(obj.start())
+    theta_hat = start.data[1].theta_hat
+    propagate = obj.propagate
     calls = []
 
     def failing(theta, x0s, ws):
         calls.append(theta)
-        if len(calls) == 1:
+        if len(calls) == 2:   # calls[0]: the start trajectory, calls[1]: the first trial
             raise np.linalg.LinAlgError("singular at the trial point")
-        return point(theta, x0s, ws)
+        return propagate(theta, x0s, ws)
 
-    monkeypatch.setattr(eng, "point", failing)
-    new = eng.step(traj, res)
-    assert new is not None and new.cost <= traj.cost
-    np.testing.assert_allclose(calls[1], traj.theta + 0.5 * (res.theta_hat - traj.theta))
+    monkeypatch.setattr(obj, "propagate", failing)
+    run = gauss_newton(obj, 1, None)
+    assert run.iterations == 1 and run.point.merit <= start.merit
+    np.testing.assert_allclose(calls[2], model.theta0 + 0.5 * (theta_hat - model.theta0))
 
 
 # -- command line ------------------------------------------------------------------------

@@ -17,10 +17,12 @@ with the exact ∂Φ, ∂Γu, ∂H, ∂D of ``model.system(θ, jacobians=True)``
     ∂x_{k+1} = Φ ∂x_k + ∂Φ x_k + ∂Γu u_k,   ∂x_0 = 0 (e_l for the l-th entry of x_0),
     ∂ŷ_k     = H ∂x_k + ∂H x_k + ∂D u_k.
 
-Gauss–Newton (MATH §3, eq. 14 with R̄ → R): ∇J = −Σ ∂ŷᵀR̃ν, M = Σ ∂ŷᵀR̃∂ŷ (+ Θ⁻¹, + P_0⁻¹
-on the x_0 block), step Δ = −M⁻¹∇J (Cholesky), halved while J does not fall; stop by
-idbench.optimize.converged_by (the paper's four digits when ``tol`` is None, with the
-predicted decrease ½∇JᵀM⁻¹∇J as guard). CRB = sqrt(diag(M⁻¹)) at the final θ.
+The objective (:class:`OutputErrorObjective`) gives ∇J = −Σ ∂ŷᵀR̃ν and the Gauss–Newton
+curvature M = Σ ∂ŷᵀR̃∂ŷ (+ Θ⁻¹, + P_0⁻¹ on the x_0 block; MATH §3, eq. 14 with R̄ → R); the
+shared ``gauss-newton`` driver (idbench.driver) steps Δ = −M⁻¹∇J inside the bounds, halves
+the step while J does not fall, stops by idbench.optimize.converged_by (the paper's four
+digits when ``tol`` is None, the predicted decrease −(∇JᵀΔ + ½ΔᵀMΔ) = ½∇JᵀM⁻¹∇J as guard)
+and reports CRB = sqrt(diag(M⁻¹)) at the final θ.
 
 ``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (its
 sensitivities run on that maneuver only); a proper P_0 adds ½(x_0−x̄_0)ᵀP_0⁻¹(x_0−x̄_0)
@@ -28,12 +30,15 @@ sensitivities run on that maneuver only); a proper P_0 adds ½(x_0−x̄_0)ᵀP_
 
 Parameters that enter only Γw (B_w) have no effect on the simulated output: InputError.
 
-Pass counting: ``simulation`` += 1 per maneuver per simulation (also the cost-only trial
-points of the step halving), ``sensitivity`` += (number of parameters of that maneuver) per
-gradient. One gradient costs (p + 1) passes per maneuver (p counting the n x_0 entries of
-that maneuver when they are estimated); the recursions for all parameters run in one
-numba kernel sweep. ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when estimated, their
-passes still made) or [θ; x_0 per maneuver], and returns the gradient of the same length.
+Pass counting: ``simulation`` += 1 per maneuver per simulation (the cost-only trial points
+of the step halving, and once more inside every gradient sweep), ``sensitivity`` += (number
+of parameters of that maneuver) per gradient. One gradient costs (p + 1) passes per
+maneuver (p counting the n x_0 entries of that maneuver when they are estimated); the
+recursions for all parameters run in one numba kernel sweep. The driver's
+``gradient_passes`` is what an iteration costs at least: one gradient and one trial
+simulation, (p + 2) per maneuver. ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when
+estimated, their passes still made) or [θ; x_0 per maneuver], and returns the gradient of
+the same length.
 """
 from __future__ import annotations
 
@@ -41,55 +46,58 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.linalg import cho_factor, cho_solve
 
+from idbench.driver import Objective, ObjectiveError, Point
 from idbench.errors import InputError
 from idbench.method import Method, Option
-from idbench.optimize import converged_by, crb_from_information
-from idbench.result import FitResult, Iteration
 from idbench.smoother import pattern_matrices
-
-FAILURES = (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
-MAX_HALVINGS = 30
 
 
 # -- kernels (explicit loops, DESIGN "Speed") ------------------------------------------
 
 @njit(cache=True)
+def _advance(Phi, Gu, u, k, x, xn):
+    """x ← Φx + Γu u_k (xn: scratch)."""
+    for i in range(x.size):
+        s = 0.0
+        for j in range(x.size):
+            s += Phi[i, j] * x[j]
+        for c in range(u.shape[1]):
+            s += Gu[i, c] * u[k, c]
+        xn[i] = s
+    x[:] = xn
+
+
+@njit(cache=True)
+def _weigh(Rt, p, e, Re, cost):
+    """Re = R̃_p e; returns cost + ½eᵀR̃_p e (added term by term)."""
+    for i in range(e.size):
+        s = 0.0
+        for j in range(e.size):
+            s += Rt[p, i, j] * e[j]
+        Re[i] = s
+        cost += 0.5 * e[i] * s
+    return cost
+
+
+@njit(cache=True)
 def simulate_cost(Phi, Gu, H, D, Rt, pat, u, z, x0):
     """½ Σ_{k∈M} ν_kᵀR̃_p ν_k of the simulation x_{k+1} = Φx_k + Γu u_k from x_0."""
     N, m = z.shape
-    n, nu = Phi.shape[0], u.shape[1]
-    x = x0.copy()
-    xn = np.zeros(n)
-    e = np.zeros(m)
+    x, xn, e, Re = x0.copy(), np.zeros(x0.size), np.zeros(m), np.zeros(m)
     cost = 0.0
     for k in range(N):
-        p = pat[k]
-        if p >= 0:
+        if pat[k] >= 0:
             for i in range(m):
                 s = z[k, i]
-                for j in range(n):
+                for j in range(x.size):
                     s -= H[i, j] * x[j]
-                for c in range(nu):
+                for c in range(u.shape[1]):
                     s -= D[i, c] * u[k, c]
                 e[i] = s
-            for i in range(m):
-                s = 0.0
-                for j in range(m):
-                    s += Rt[p, i, j] * e[j]
-                cost += 0.5 * e[i] * s
-        if k == N - 1:
-            break
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += Phi[i, j] * x[j]
-            for c in range(nu):
-                s += Gu[i, c] * u[k, c]
-            xn[i] = s
-        for i in range(n):
-            x[i] = xn[i]
+            cost = _weigh(Rt, pat[k], e, Re, cost)
+        if k < N - 1:
+            _advance(Phi, Gu, u, k, x, xn)
     return cost
 
 
@@ -104,20 +112,12 @@ def simulate_sensitivity(Phi, Gu, H, D, dPhi, dGu, dH, dD, act, Rt, pat, u, z, x
     Returns ½ΣνᵀR̃ν.
     """
     N, m = z.shape
-    n, nu = Phi.shape[0], u.shape[1]
-    P = dx0.shape[0]
-    x = x0.copy()
-    xn = np.zeros(n)
-    X = dx0.copy()          # ∂x_k, (P, n)
-    Xn = np.zeros((P, n))
-    Y = np.zeros((P, m))    # ∂ŷ_k
-    RY = np.zeros((P, m))   # R̃ ∂ŷ_k
-    e = np.zeros(m)
-    Re = np.zeros(m)
-    for i in range(P):
-        grad[i] = 0.0
-        for j in range(P):
-            info[i, j] = 0.0
+    n, nu, P = Phi.shape[0], u.shape[1], dx0.shape[0]
+    x, xn, X, Xn = x0.copy(), np.zeros(n), dx0.copy(), np.zeros((P, n))  # X: ∂x_k (P, n)
+    Y, RY = np.zeros((P, m)), np.zeros((P, m))                           # ∂ŷ_k, R̃ ∂ŷ_k
+    e, Re = np.zeros(m), np.zeros(m)
+    grad[:] = 0.0
+    info[:, :] = 0.0
     cost = 0.0
     for k in range(N):
         p = pat[k]
@@ -131,12 +131,7 @@ def simulate_sensitivity(Phi, Gu, H, D, dPhi, dGu, dH, dD, act, Rt, pat, u, z, x
         if p >= 0:
             for i in range(m):
                 e[i] = z[k, i] - ys[k, i]
-            for i in range(m):
-                s = 0.0
-                for j in range(m):
-                    s += Rt[p, i, j] * e[j]
-                Re[i] = s
-                cost += 0.5 * e[i] * s
+            cost = _weigh(Rt, p, e, Re, cost)
             for a in range(P):
                 for i in range(m):
                     s = 0.0
@@ -178,270 +173,147 @@ def simulate_sensitivity(Phi, Gu, H, D, dPhi, dGu, dH, dD, act, Rt, pat, u, z, x
                     for c in range(nu):
                         s += dGu[a, i, c] * u[k, c]
                 Xn[a, i] = s
-        for a in range(P):
-            for i in range(n):
-                X[a, i] = Xn[a, i]
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += Phi[i, j] * x[j]
-            for c in range(nu):
-                s += Gu[i, c] * u[k, c]
-            xn[i] = s
-        for i in range(n):
-            x[i] = xn[i]
+        X[:, :] = Xn
+        _advance(Phi, Gu, u, k, x, xn)
     for a in range(P):
         for b in range(a):
             info[b, a] = info[a, b]
     return cost
 
 
-# -- the problem seen by output error --------------------------------------------------
-
-class _Setup:
-    """θ-independent pieces: patterns and R̃_p per maneuver, the parameter layout
-    φ = [θ; x_0 of maneuver 1; ...] (x_0 blocks only when estimated)."""
-
-    def __init__(self, problem, estimate_x0):
-        model = problem.model
-        self.problem, self.model = problem, model
-        self.p, self.n = model.p, model.n
-        self.est = bool(estimate_x0)
-        self.mans = problem.dataset.maneuvers
-        self.alphas = problem.dataset.weights
-        self.pats, self.Rts = [], []
-        for man in self.mans:
-            pat, masks = man.patterns
-            _, _, Rt = pattern_matrices(np.zeros((man.z.shape[1], self.n)), model.R, masks)
-            self.pats.append(pat)
-            self.Rts.append(np.ascontiguousarray(Rt))
-        self.size = self.p + (self.n * len(self.mans) if self.est else 0)
-        self.x0_prior = (problem.P0inv if self.est and problem.P0inv is not None
-                         and not problem.x0_known else None)
-        used = set()
-        for key, mat in model.matrices.items():
-            if key not in ("Gamma_w", "B_w"):
-                for _, _, ex in mat.entries:
-                    used |= ex.names
-        for name in model.names:
-            if name not in used:
-                raise InputError(model.source, f"parameters.{name}",
-                                 "enters only the process-noise matrix (Gamma_w / B_w): output "
-                                 "error has no process noise and no information on it")
-
-    def full(self, phi):
-        """[θ; x_0 per maneuver] from θ alone (x_0 = x̄_0) or from the full vector."""
-        phi = np.asarray(phi, dtype=float)
-        if phi.size == self.size:
-            return phi.copy()
-        if phi.size != self.p:
-            raise InputError("option", "theta", f"{phi.size} values, expected {self.p} "
-                             f"(or {self.size} with the initial states)")
-        return np.concatenate([phi] + [self.problem.x0bar] * (len(self.mans) if self.est
-                                                                 else 0))
-
-    def x0(self, phi, j):
-        if not self.est:
-            return np.array(self.problem.x0bar, dtype=float)
-        o = self.p + j * self.n
-        return phi[o:o + self.n].copy()
-
-    def x0_term(self, phi):
-        """½Σ_j α_j(x_0j−x̄_0)ᵀP_0⁻¹(x_0j−x̄_0), its gradient and information (estimated x_0)."""
-        g, M = np.zeros(self.size), np.zeros((self.size, self.size))
-        if self.x0_prior is None:
-            return 0.0, g, M
-        J = 0.0
-        for j, a in enumerate(self.alphas):
-            o = self.p + j * self.n
-            d = phi[o:o + self.n] - self.problem.x0bar
-            J += 0.5 * a * float(d @ self.x0_prior @ d)
-            g[o:o + self.n] = a * self.x0_prior @ d
-            M[o:o + self.n, o:o + self.n] = a * self.x0_prior
-        return J, g, M
-
-
-def cost(setup, phi):
-    """J_T at φ (simulations only; one ``simulation`` pass per maneuver)."""
-    pr, model = setup.problem, setup.model
-    theta = phi[:setup.p]
-    s = model.system(theta)
-    J = pr.prior_term(theta)[0] + setup.x0_term(phi)[0]
-    for j, (man, a) in enumerate(zip(setup.mans, setup.alphas)):
-        J += a * simulate_cost(s.Phi, s.Gamma_u, s.H, s.D, setup.Rts[j], setup.pats[j],
-                               man.u, man.z, setup.x0(phi, j))
-        pr.passes["simulation"] += 1
-    if not math.isfinite(J):
-        raise FloatingPointError("cost not finite")
-    return float(J)
-
+# -- the objective ---------------------------------------------------------------------
 
 def _activity(jac, p):
+    """Bits 1, 2, 4, 8 per parameter: which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero."""
     act = np.zeros(p, dtype=np.int64)
     for bit, key in ((1, "Phi"), (2, "Gamma_u"), (4, "H"), (8, "D")):
         act |= np.where(np.any(jac[key].reshape(p, -1) != 0, axis=1), bit, 0)
     return act
 
 
-def cost_gradient_information(setup, phi):
-    """(J_T, ∇J_T, M) at φ: one simulation + sensitivity sweep per maneuver."""
-    pr, model = setup.problem, setup.model
-    p, n = setup.p, setup.n
-    theta = phi[:p]
-    s, jac = model.system(theta, jacobians=True)
-    J, gp = pr.prior_term(theta)
-    Jx, g, M = setup.x0_term(phi)
-    J += Jx
-    g[:p] += gp
-    M[:p, :p] += np.diag(pr.prior_weight)
-    P = p + (n if setup.est else 0)
+class OutputErrorObjective(Objective):
+    """J_T at φ = [θ; x_0 per maneuver]: one simulation per maneuver (trial points), or one
+    simulation-and-sensitivity sweep per maneuver for ∇J_T and the information M."""
+    curvature = "gauss-newton"
+    curvature_label = "Gauss–Newton information of the simulated outputs"
 
-    def pad(d, extra):
-        if not setup.est:
-            return np.ascontiguousarray(d)
-        return np.ascontiguousarray(np.concatenate([d, np.zeros((n,) + extra)]))
+    def __init__(self, problem, options):
+        super().__init__(problem, options)
+        model = problem.model
+        self.n, self.est = model.n, bool(options["estimate_initial_state"])
+        self.mans, self.alphas = problem.dataset.maneuvers, problem.dataset.weights
+        self.pats, self.Rts = [], []
+        for man in self.mans:
+            pat, masks = man.patterns
+            _, _, Rt = pattern_matrices(np.zeros((man.z.shape[1], self.n)), model.R, masks)
+            self.pats.append(pat)
+            self.Rts.append(np.ascontiguousarray(Rt))
+        if self.est:
+            self.extra_names = tuple(f"x0[{j}].{s}" for j in range(len(self.mans))
+                                     for s in model.states)
+        self.x0_prior = (problem.P0inv if self.est and problem.P0inv is not None
+                         and not problem.x0_known else None)
+        used = set().union(*(ex.names for key, mat in model.matrices.items()
+                             if key not in ("Gamma_w", "B_w") for _, _, ex in mat.entries))
+        unused = [name for name in model.names if name not in used]
+        if unused:
+            raise InputError(model.source, f"parameters.{unused[0]}",
+                             "enters only the process-noise matrix (Gamma_w / B_w): output "
+                             "error has no process noise and no information on it")
 
-    dPhi, dGu = pad(jac["Phi"], (n, n)), pad(jac["Gamma_u"], s.Gamma_u.shape)
-    dH, dD = pad(jac["H"], s.H.shape), pad(jac["D"], s.D.shape)
-    act = np.concatenate([_activity(jac, p), np.zeros(P - p, dtype=np.int64)])
-    dx0 = np.zeros((P, n))
-    dx0[p:] = np.eye(n)[:P - p]
-    gl, Ml = np.zeros(P), np.zeros((P, P))
-    for j, (man, a) in enumerate(zip(setup.mans, setup.alphas)):
-        ys = np.empty(man.z.shape)
-        c = simulate_sensitivity(s.Phi, s.Gamma_u, s.H, s.D, dPhi, dGu, dH, dD, act,
-                                 setup.Rts[j], setup.pats[j], man.u, man.z, setup.x0(phi, j),
-                                 dx0, gl, Ml, ys)
-        pr.passes["simulation"] += 1
-        pr.passes["sensitivity"] += P
-        J += a * c
-        idx = np.arange(p) if not setup.est else np.concatenate(
-            [np.arange(p), p + j * n + np.arange(n)])
-        g[idx] += a * gl
-        M[np.ix_(idx, idx)] += a * Ml
-    if not (math.isfinite(J) and np.all(np.isfinite(g)) and np.all(np.isfinite(M))):
-        raise FloatingPointError("cost or sensitivities not finite")
-    return float(J), g, 0.5 * (M + M.T)
+    def extra_start(self):
+        return np.concatenate([np.zeros(0)] + [self.problem.x0bar] * (len(self.mans)
+                                                                        if self.est else 0))
 
+    def full(self, x):
+        if np.size(x) not in (self.p, self.size):
+            raise InputError("option", "theta", f"{np.size(x)} values, expected {self.p} "
+                             f"(or {self.size} with the initial states)")
+        return super().full(x)
 
-def gauss_newton_direction(M, g, phi, lo, hi):
-    """Δ = −M⁻¹g (Cholesky; Levenberg-damped if M is singular); parameters sitting on a
-    bound whose step points outward are held there and the rest re-solved."""
-    free = np.ones(phi.size, dtype=bool)
-    for _ in range(phi.size + 1):
-        d = np.zeros_like(phi)
-        if free.any():
-            Mf = M[np.ix_(free, free)]
-            try:
-                d[free] = -cho_solve(cho_factor(Mf), g[free])
-            except np.linalg.LinAlgError:
-                mu = 1e-10 * max(float(np.max(np.diag(Mf), initial=0.0)), 1e-300)
-                d[free] = -np.linalg.lstsq(Mf + mu * np.eye(Mf.shape[0]), g[free],
-                                           rcond=None)[0]
-        out = free & (((phi <= lo) & (d < 0)) | ((phi >= hi) & (d > 0)))
-        if not out.any():
-            return d
-        free &= ~out
-    return np.zeros_like(phi)
+    def x0(self, phi, j):
+        o = self.p + j * self.n
+        return phi[o:o + self.n].copy() if self.est else np.array(self.problem.x0bar, float)
 
+    def x0_term(self, phi):
+        """½Σ_j α_j(x_0j−x̄_0)ᵀP_0⁻¹(x_0j−x̄_0), its gradient and information (estimated x_0)."""
+        J, g, M = 0.0, np.zeros(self.size), np.zeros((self.size, self.size))
+        for j, a in enumerate(self.alphas if self.x0_prior is not None else ()):
+            o = slice(self.p + j * self.n, self.p + (j + 1) * self.n)
+            d = phi[o] - self.problem.x0bar
+            J += 0.5 * a * float(d @ self.x0_prior @ d)
+            g[o], M[o, o] = a * self.x0_prior @ d, a * self.x0_prior
+        return J, g, M
 
-def _max_step(phi, d, lo, hi):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        up = np.where(d > 0, (hi - phi) / d, np.inf)
-        dn = np.where(d < 0, (lo - phi) / d, np.inf)
-    return float(min(np.min(up, initial=np.inf), np.min(dn, initial=np.inf)))
+    def trial(self, x):
+        """J_T at φ (simulations only; one ``simulation`` pass per maneuver)."""
+        pr, phi = self.problem, np.array(x, dtype=float)
+        s = pr.model.system(phi[:self.p])
+        J = pr.prior_term(phi[:self.p])[0] + self.x0_term(phi)[0]
+        for j, (man, a) in enumerate(zip(self.mans, self.alphas)):
+            J += a * simulate_cost(s.Phi, s.Gamma_u, s.H, s.D, self.Rts[j], self.pats[j],
+                                   man.u, man.z, self.x0(phi, j))
+            pr.passes["simulation"] += 1
+        if not math.isfinite(J):
+            raise ObjectiveError("cost not finite")
+        return Point(phi, float(J))
+
+    def evaluate(self, x, curvature=True):
+        """(J_T, ∇J_T, M) at φ: one simulation + sensitivity sweep per maneuver."""
+        pr, p, n = self.problem, self.p, self.n
+        phi = np.array(x.x if isinstance(x, Point) else x, dtype=float)
+        theta = phi[:p]
+        s, jac = pr.model.system(theta, jacobians=True)
+        J, gp = pr.prior_term(theta)
+        Jx, g, M = self.x0_term(phi)
+        J += Jx
+        g[:p] += gp
+        M[:p, :p] += np.diag(pr.prior_weight)
+        P = p + (n if self.est else 0)
+
+        def pad(d, extra):
+            return np.ascontiguousarray(np.concatenate([d, np.zeros((P - p,) + extra)]))
+
+        dPhi, dGu = pad(jac["Phi"], (n, n)), pad(jac["Gamma_u"], s.Gamma_u.shape)
+        dH, dD = pad(jac["H"], s.H.shape), pad(jac["D"], s.D.shape)
+        act = np.concatenate([_activity(jac, p), np.zeros(P - p, dtype=np.int64)])
+        dx0 = np.zeros((P, n))
+        dx0[p:] = np.eye(n)[:P - p]
+        gl, Ml = np.zeros(P), np.zeros((P, P))
+        for j, (man, a) in enumerate(zip(self.mans, self.alphas)):
+            c = simulate_sensitivity(s.Phi, s.Gamma_u, s.H, s.D, dPhi, dGu, dH, dD, act,
+                                     self.Rts[j], self.pats[j], man.u, man.z, self.x0(phi, j),
+                                     dx0, gl, Ml, np.empty(man.z.shape))
+            pr.passes["simulation"] += 1
+            pr.passes["sensitivity"] += P
+            J += a * c
+            idx = np.concatenate([np.arange(p), p + j * n + np.arange(P - p)])
+            g[idx] += a * gl
+            M[np.ix_(idx, idx)] += a * Ml
+        if not (math.isfinite(J) and np.all(np.isfinite(g)) and np.all(np.isfinite(M))):
+            raise ObjectiveError("cost or sensitivities not finite")
+        return Point(phi, float(J), g, 0.5 * (M + M.T))
+
+    def step(self, point, d, alpha):
+        """The trial θ + αd (clipped to the bounds against rounding). d = 0 (∇J = 0, or every
+        parameter held on a bound) would only repeat the current point: no simulation."""
+        if not np.any(d):
+            raise ObjectiveError("the Gauss–Newton step is zero")
+        return self.trial(np.clip(point.x + alpha * d, *self.bounds()))
+
+    def initial_states(self, point):
+        return tuple(self.x0(point.x, j) for j in range(len(self.mans)))
 
 
 class OutputError(Method):
     name = "output-error"
     summary = ("output error: Gauss–Newton on the deterministic simulation (no process "
                "noise), output sensitivities, step halving")
+    driver = "gauss-newton"
     options = {
         "estimate_initial_state": Option(bool, False, "estimate each maneuver's x0 as n "
                                          "extra parameters (else x0 = the model's mean)"),
     }
 
-    def evaluate(self, problem, theta, options):
-        setup = _Setup(problem, options["estimate_initial_state"])
-        phi = setup.full(theta)
-        try:
-            J, g, _ = cost_gradient_information(setup, phi)
-        except FAILURES:
-            return math.inf, None
-        return J, g[:np.asarray(theta).size]
-
-    def fit(self, problem, options):
-        setup = _Setup(problem, options["estimate_initial_state"])
-        model, p = problem.model, problem.model.p
-        tol, max_iter = options["tol"], options["max_iter"]
-        lo_t, hi_t = problem.bounds()
-        extra = setup.size - p
-        lo = np.concatenate([lo_t, np.full(extra, -np.inf)])
-        hi = np.concatenate([hi_t, np.full(extra, np.inf)])
-        phi = setup.full(model.theta0)
-        nman = len(setup.mans)
-        gradient_passes = nman * (p + 1) + (nman * setup.n if setup.est else 0)
-
-        def result(phi, J, M, converged, it, trace, message):
-            crb = np.full(p, math.inf)
-            if M is not None:
-                full, ok = crb_from_information(M)
-                crb = full[:p]
-                if not ok:
-                    message += "; information matrix not positive definite: CRB infinite"
-            x0s = tuple(setup.x0(phi, j) for j in range(nman))
-            return FitResult(method=self.name, names=model.names, estimates=phi[:p].copy(),
-                             crb=crb, cost=J, converged=converged, iterations=it,
-                             trace=tuple(trace), passes=dict(problem.passes),
-                             gradient_passes=gradient_passes, initial_states=x0s,
-                             message=message, options=dict(options))
-
-        try:
-            J, g, M = cost_gradient_information(setup, phi)
-        except FAILURES as exc:
-            return result(phi, math.inf, None, False, 0,
-                          [Iteration(0, math.inf, phi[:p].copy(), np.full(p, np.nan))],
-                          f"cannot evaluate at the start values: {exc}")
-        trace = [Iteration(0, J, phi[:p].copy(), g[:p].copy())]
-        converged, message, it = False, f"reached max_iter = {max_iter}", 0
-        while it < max_iter:
-            d = gauss_newton_direction(M, g, phi, lo, hi)
-            predicted = -0.5 * float(g @ d)
-            if not np.any(d) or not predicted > 0:
-                converged, message = True, "Gauss–Newton step is zero"
-                break
-            alpha = min(1.0, _max_step(phi, d, lo, hi))
-            new = None
-            for _ in range(MAX_HALVINGS):
-                trial = np.clip(phi + alpha * d, lo, hi)
-                try:
-                    Jt = cost(setup, trial)
-                except FAILURES:
-                    Jt = math.inf
-                if Jt < J:
-                    new = trial
-                    break
-                alpha *= 0.5
-            if new is None:
-                if converged_by(J, J - predicted, tol) or predicted <= 1e-12 * abs(J):
-                    converged = True
-                    message = "no lower cost along the Gauss–Newton step (at its minimum)"
-                else:
-                    message = "step halving found no lower cost"
-                break
-            try:
-                J_new, g_new, M_new = cost_gradient_information(setup, new)
-            except FAILURES as exc:
-                message = f"sensitivities failed at iteration {it + 1}: {exc}"
-                break
-            it += 1
-            d_new = gauss_newton_direction(M_new, g_new, new, lo, hi)
-            done = converged_by(J, J_new, tol, predicted=max(-0.5 * float(g_new @ d_new), 0.0))
-            phi, J, g, M = new, J_new, g_new, M_new
-            trace.append(Iteration(it, J, phi[:p].copy(), g[:p].copy()))
-            if done:
-                converged = True
-                message = ("J unchanged in four significant digits" if tol is None
-                           else f"relative change of J below tol = {tol:g}")
-                break
-        return result(phi, J, M, converged, it, trace, message)
+    def objective(self, problem, options):
+        return OutputErrorObjective(problem, options)
