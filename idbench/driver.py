@@ -187,7 +187,7 @@ def active_set_direction(M, g, x, lo, hi, p):
     return dc
 
 
-def _stop_message(tol):
+def stop_message(tol):
     return ("J unchanged in four significant digits" if tol is None
             else f"relative change of J below tol = {tol:g}")
 
@@ -257,7 +257,7 @@ def gauss_newton(objective, max_iter, tol):
         done = converged_by(point.cost, new.cost, tol, predicted=objective.stop_guard(new, d_new))
         point, d = new, d_new
         if done:
-            converged, message = True, _stop_message(tol)
+            converged, message = True, stop_message(tol)
             break
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
@@ -343,14 +343,14 @@ def build_result(method, objective, run, crb_method=None):
     crb, message = run.crb, run.message
     if crb is None:
         crb, message = curvature_crb(objective, run.point, message)
+    x0s = tuple(objective.initial_states(run.point)) if run.point is not None else ()
     return FitResult(method=method.name, names=problem.model.names,
                      estimates=np.array(run.x[:p], dtype=float), crb=np.asarray(crb)[:p],
                      cost=run.point.cost if run.point is not None else math.inf,
                      converged=run.converged, iterations=run.iterations,
                      trace=tuple(run.trace), passes=dict(problem.passes),
                      gradient_passes=int(run.gradient_passes),
-                     initial_states=(tuple(objective.initial_states(run.point))
-                                     if run.point is not None else ()),
+                     initial_states=x0s,
                      message=message, options=dict(objective.options),
                      crb_method=crb_method or run.crb_method or objective.curvature_label)
 

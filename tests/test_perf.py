@@ -141,3 +141,28 @@ def test_steady_smoother_memory_grows_linearly():
     (p1, _), (p2, _) = perf.peak_memory(200_000), perf.peak_memory(400_000)
     per_sample = (p2 - p1) * 2 ** 20 / 200_000
     assert 0 < per_sample < 40 * 12 * 8, per_sample   # O(n) doubles per sample
+
+
+def test_timing_protocol_interleaves_and_counts():
+    """idbench.timing, the one protocol behind every CPU number: rounds rotate the order,
+    each job gets its count of samples, a batch is timed as one sample."""
+    from idbench import timing
+    calls = []
+    jobs = {k: (calls.append, (k,)) for k in "abc"}
+    samples = timing.interleaved(jobs, {"a": 3, "b": 1, "c": 2}, batches={"c": 4})
+    assert calls == ["a", "b"] + ["c"] * 4 + ["c"] * 4 + ["a"] + ["a"]
+    assert {k: len(v) for k, v in samples.items()} == {"a": 3, "b": 1, "c": 2}
+    calls.clear()
+    timing.interleaved(jobs, 2, groups=[["a", "b"], ["c"]])
+    assert calls == ["a", "b", "c", "c", "a", "b"]
+    assert timing.quartiles([2.0]) == (2.0, 2.0, 2.0)
+    assert timing.quartiles([1.0, 2.0, 3.0, 4.0, 5.0])[0] == 3.0
+
+
+def test_one_writer_for_every_table(tmp_path):
+    from idbench.io import write_table
+    path = tmp_path / "t.csv"
+    write_table(path, ["x", "y", "z"], [[0.1, math.nan, np.bool_(True)],
+                                        [np.int64(3), 1e-300, "s"]])
+    assert path.read_text() == "x,y,z\n0.1,,True\n3,1e-300,s\n"
+    assert not list(tmp_path.glob(".*.tmp"))

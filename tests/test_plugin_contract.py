@@ -131,19 +131,44 @@ def write_plugin(folder, stem, name, requires=()):
     return path
 
 
-def test_template_is_skipped_by_discovery_but_is_a_working_method(fresh_registry):
-    path = ROOT / "idbench" / "methods" / "template_method.py"
+def load_template(stem):
+    """The one Method class of a template file, loaded by path (discovery skips it)."""
+    path = ROOT / "idbench" / "methods" / f"{stem}.py"
     assert path.exists()
     found = registry()
-    assert not any(e.origin.endswith("template_method.py") for e in found.values())
-    spec = importlib.util.spec_from_file_location("_template_check", path)
+    assert not any(e.origin.endswith(f"{stem}.py") for e in found.values())
+    spec = importlib.util.spec_from_file_location(f"_{stem}_check", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)          # valid Python, importable on its own
     classes = [c for c in vars(module).values()
                if isinstance(c, type) and issubclass(c, Method) and c is not Method]
     assert len(classes) == 1
     assert classes[0].name not in found
-    check_contract(classes[0](), classes[0].name)
+    return classes[0]
+
+
+def test_template_is_skipped_by_discovery_but_is_a_working_method(fresh_registry):
+    cls = load_template("template_method")
+    check_contract(cls(), cls.name)
+
+
+def test_gauss_newton_template_is_a_working_method_that_agrees_with_output_error(
+        fresh_registry):
+    """template_gauss_newton.py (the toy output-error objective on the gauss-newton driver)
+    meets the contract and finds the shipped output-error method's minimum of the same cost:
+    estimates within 1e-3 CRB, CRBs (the same information matrix) within 1e-6."""
+    cls = load_template("template_gauss_newton")
+    assert cls.driver == "gauss-newton"
+    assert len((ROOT / "idbench" / "methods" / "template_gauss_newton.py").read_text()
+               .splitlines()) < 120
+    res = check_contract(cls(), cls.name)
+    oe = get_method("output-error")
+    ref = oe.fit(scalar_problem(), oe.parse_options({}))
+    assert res.converged and ref.converged
+    assert np.all(np.abs(res.estimates - ref.estimates) < 1e-3 * ref.crb)
+    np.testing.assert_allclose(res.crb, ref.crb, rtol=1e-6)
+    assert res.cost == pytest.approx(ref.cost, rel=1e-9)
+    assert set(res.passes) == {"simulation", "sensitivity"}
 
 
 def test_a_method_file_in_an_IDBENCH_METHODS_folder_is_found(tmp_path, monkeypatch,
