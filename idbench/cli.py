@@ -37,7 +37,10 @@ def build_parser():
     p.add_argument("--output", required=True)
 
     p = sub.add_parser("bench", help="run benchmark scenarios into a results folder")
-    p.add_argument("scenarios", nargs="*")
+    p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                   help="a shipped scenario's name or a scenario file's path, or a speed "
+                        "study: perf, scaling (default: the shipped scenarios with "
+                        "[bench] default = true)")
     p.add_argument("--methods")
     p.add_argument("--seeds", type=int, default=None,
                    help="noise realizations per scenario (default: the scenario's bench.seeds, 1)")

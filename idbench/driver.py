@@ -25,7 +25,7 @@ import numpy as np
 from scipy.linalg import LinAlgError
 
 from .errors import InputError
-from .linalg import spd_solve
+from .linalg import spd_inverse, spd_solve
 from .optimize import (converged_by, crb_from_information, hessian_by_differences,
                        inverse_hessian_guess, max_step, quasi_newton)
 from .result import FitResult, Iteration
@@ -33,6 +33,51 @@ from .result import FitResult, Iteration
 MAX_HALVINGS = 30       # step halvings of the Gauss–Newton driver before giving up
 NUMERICAL_FAILURES = (LinAlgError, ValueError, FloatingPointError, ZeroDivisionError,
                       OverflowError)
+
+
+OPTIMAL_STEP = 1e-3     # optimal: the remaining Newton step is below 1e-3 CRB in every parameter
+OPTIMAL_TOL = 1e-12     # stop=optimal: relative change of J where the quasi-Newton iterations end
+POLISH_ROUNDS = 3       # quasi-Newton restarts from the exact Hessian while not yet optimal
+NO_INFORMATION = 1e-12  # a curvature row below this × the largest diagonal: no information
+
+
+def informed(C):
+    """Parameters the curvature C informs: a row of C not (numerically) zero."""
+    scale = max(float(np.max(np.abs(np.diag(C)), initial=0.0)), 1e-300)
+    return np.max(np.abs(C), axis=1, initial=0.0) > NO_INFORMATION * scale
+
+
+def optimality(C, g):
+    """The first-order test at a point, in CRB units: with Δ = C⁻¹g (the remaining Newton
+    step) and σ = sqrt(diag C⁻¹) (the CRB), returns (crb, max_i |Δ_i|/σ_i, positive
+    definite). Parameters on which C has no information get σ = inf and do not count;
+    (inf…, inf, False) when C restricted to the others is not positive definite."""
+    size = g.size
+    crb = np.full(size, math.inf)
+    if C is None or not np.all(np.isfinite(C)) or not np.all(np.isfinite(g)):
+        return crb, math.inf, False
+    ok = informed(C)
+    if not ok.any():
+        return crb, math.inf, False
+    try:
+        Ci = spd_inverse(C[np.ix_(ok, ok)])
+    except LinAlgError:
+        return crb, math.inf, False
+    sigma = np.sqrt(np.clip(np.diag(Ci), 1e-300, None))
+    crb[ok] = sigma
+    return crb, float(np.max(np.abs(Ci @ g[ok]) / sigma)), True
+
+
+def verdict(C, g, names, label):
+    """(crb, optimality, converged-at-optimum, message) of the answer (docs/methods.md)."""
+    crb, opt, pd = optimality(C, g)
+    if not pd:
+        return crb, opt, False, f"{label} not positive definite at the answer: not a minimum"
+    none = [n for n, i in zip(names, informed(C)) if not i]
+    note = ("; no information on " + ", ".join(none) + ": CRB null") if none else ""
+    if opt <= OPTIMAL_STEP:
+        return crb, opt, True, f"optimal: remaining Newton step {opt:.1e} CRB{note}"
+    return crb, opt, False, f"not optimal: remaining Newton step {opt:.2g} CRB{note}"
 
 
 class ObjectiveError(ArithmeticError):
@@ -84,6 +129,10 @@ class Objective:
     @property
     def size(self):
         return self.p + len(self.extra_names)
+
+    @property
+    def names(self):
+        return tuple(self.problem.model.names) + tuple(self.extra_names)
 
     def start(self):
         return np.concatenate([self.problem.model.theta0, self.extra_start()])
@@ -208,10 +257,14 @@ class Run:
     gradient_passes: int
     crb: np.ndarray | None = None
     crb_method: str = ""
+    optimality: float = math.nan   # the remaining Newton step in CRB units (max over θ)
 
 
-def gauss_newton(objective, max_iter, tol):
-    """The Gauss–Newton / Newton driver with step halving (module docstring)."""
+def gauss_newton(objective, max_iter, tol, stop="paper"):
+    """The Gauss–Newton / Newton driver with step halving (module docstring). ``stop``:
+    "paper" — J unchanged in four significant digits (or by ``tol``), with the predicted
+    decrease as guard; "optimal" — the remaining Newton step, with the declared curvature,
+    below OPTIMAL_STEP CRB in every parameter (:func:`optimality`)."""
     problem, p = objective.problem, objective.p
     lo, hi = objective.bounds()
     x = objective.start()
@@ -243,6 +296,8 @@ def gauss_newton(objective, max_iter, tol):
         if trial is None:
             converged = (converged_by(point.merit, point.merit - predicted, tol)
                          or predicted <= 1e-12 * abs(point.merit))
+            if stop == "optimal":
+                converged = optimality(point.curvature, point.gradient)[1] <= OPTIMAL_STEP
             message = ("no lower cost along the Gauss–Newton step, which predicts no "
                        "further decrease" if converged else "step halving found no lower cost")
             break
@@ -254,18 +309,37 @@ def gauss_newton(objective, max_iter, tol):
         it += 1
         d_new = objective.direction(new, lo, hi)
         trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
-        done = converged_by(point.cost, new.cost, tol, predicted=objective.stop_guard(new, d_new))
+        if stop == "optimal":
+            done = optimality(new.curvature, new.gradient)[1] <= OPTIMAL_STEP
+        else:
+            done = converged_by(point.cost, new.cost, tol,
+                                predicted=objective.stop_guard(new, d_new))
         point, d = new, d_new
         if done:
             converged, message = True, stop_message(tol)
             break
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
-    return Run(point, point.x, converged, it, trace, message, gradient_passes)
+    crb, opt, optimal, said = verdict(point.curvature, point.gradient, objective.names,
+                                      objective.curvature_label or "curvature")
+    if stop == "optimal" and converged and optimal:
+        message = said
+    else:
+        converged = converged and (optimal or stop != "optimal")
+        message += "; " + said
+    return Run(point, point.x, converged, it, trace, message, gradient_passes, crb,
+               optimality=opt)
 
 
-def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="identity"):
-    """The paper's rank-two quasi-Newton driver on an objective (module docstring)."""
+def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="identity",
+                     stop="paper"):
+    """The paper's rank-two quasi-Newton driver on an objective (module docstring).
+
+    ``stop="optimal"``: the iterations end at a relative change of J of OPTIMAL_TOL (or
+    ``tol``); then the Hessian by central differences of the exact gradient decides — the
+    remaining Newton step must be below OPTIMAL_STEP CRB — and, while it is not, the
+    quasi-Newton method restarts from there with that Hessian (at most POLISH_ROUNDS
+    times). ``stop="paper"``: the paper's four-digit rule (or ``tol``) alone."""
     problem = objective.problem
     last = {}
     measured = []      # passes of the first cost-and-gradient evaluation
@@ -302,28 +376,48 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     x0 = objective.start()
     if initial_hessian == "differences":
         H0 = inverse_hessian_guess(hessian_by_differences(gradient_or_nan, x0))
-    qn = quasi_newton(evaluate, x0, max_iter, tol, bounds=objective.bounds(), H0=H0,
-                      cost_floor=objective.cost_floor)
+    bounds = objective.bounds()
+    qn = quasi_newton(evaluate, x0, max_iter, tol if stop == "paper" or tol is not None
+                      else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor)
+    trace, iterations, updates = list(qn.trace), qn.iterations, qn.updates
+    hess = None
+    if stop == "optimal" or crb == "hessian":
+        hess = hessian_by_differences(gradient_or_nan, qn.theta)
+    for _ in range(POLISH_ROUNDS if stop == "optimal" else 0):
+        opt = optimality(hess, qn.gradient)[1]
+        if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
+            break   # optimal, out of iterations, or no Hessian to restart from
+        qn = quasi_newton(evaluate, qn.theta, max_iter - iterations, tol or OPTIMAL_TOL,
+                          bounds=bounds, H0=inverse_hessian_guess(hess))
+        trace += [Iteration(iterations + t.iteration, t.cost, t.theta, t.gradient)
+                  for t in qn.trace[1:]]
+        iterations += qn.iterations
+        updates += qn.updates
+        hess = hessian_by_differences(gradient_or_nan, qn.theta)
     point = last.get(qn.theta.tobytes()) or safely(objective.evaluate, qn.theta)
-    message = qn.message
-    if crb == "bfgs" and qn.updates == 0 and H0 is None:
+    message, converged, opt = qn.message, qn.converged, math.nan
+    if hess is not None:
+        exact, opt, optimal, said = verdict(hess, qn.gradient, objective.names, "Hessian")
+        if stop == "optimal" and converged and optimal:
+            message = said
+        else:
+            converged = converged and (optimal or stop != "optimal")
+            message += "; " + said
+    if crb == "bfgs" and updates == 0 and H0 is None:
         bounds = np.full(objective.size, np.inf)   # H is still the identity: no bound
         message += "; no rank-two update was made: CRB unknown (use crb=hessian)"
     elif crb == "bfgs":
         bounds = np.sqrt(np.clip(np.diag(qn.inverse_hessian), 0, None))
-        if qn.updates < objective.size and H0 is None:
-            message += (f"; BFGS matrix from {qn.updates} updates for "
+        if updates < objective.size and H0 is None:
+            message += (f"; BFGS matrix from {updates} updates for "
                         f"{objective.size} parameters: CRB rough (crb=hessian is exact)")
     else:
-        bounds, ok = crb_from_information(hessian_by_differences(gradient_or_nan, qn.theta))
-        if not ok:
-            message += "; Hessian not positive definite: CRB infinite"
+        bounds = exact
     if point is None:
         point = Point(qn.theta, qn.cost, qn.gradient)
-    return Run(point, qn.theta, qn.converged, qn.iterations, qn.trace, message,
-               measured[0], bounds,
-               "BFGS matrix (paper eq. 36)" if crb == "bfgs"
-               else "Hessian by central differences of the exact gradient")
+    return Run(point, qn.theta, converged, iterations, trace, message, measured[0], bounds,
+               "BFGS matrix (paper eq. 36; approximate)" if crb == "bfgs"
+               else "Hessian by central differences of the exact gradient", opt)
 
 
 def curvature_crb(objective, point, message):
@@ -352,17 +446,20 @@ def build_result(method, objective, run, crb_method=None):
                      gradient_passes=int(run.gradient_passes),
                      initial_states=x0s,
                      message=message, options=dict(objective.options),
+                     optimality=run.optimality,
                      crb_method=crb_method or run.crb_method or objective.curvature_label)
 
 
 def drive(method, objective, options):
     """Run ``method.driver`` on the objective and build the FitResult."""
+    stop = options.get("stop", "paper")
     if method.driver == "gauss-newton":
-        run = gauss_newton(objective, options["max_iter"], options["tol"])
+        run = gauss_newton(objective, options["max_iter"], options["tol"], stop)
     elif method.driver == "quasi-newton":
         run = quasi_newton_run(objective, options["max_iter"], options["tol"],
                                crb=options.get("crb", "bfgs"),
-                               initial_hessian=options.get("initial_hessian", "identity"))
+                               initial_hessian=options.get("initial_hessian", "identity"),
+                               stop=stop)
     else:
         raise ValueError(f"{method.name}: unknown driver {method.driver!r}")
     return build_result(method, objective, run)

@@ -1,68 +1,78 @@
-"""The benchmark harness: scenarios × variants × methods × seeds, timed side by side.
+"""Benchmark campaigns: scenarios × variants × methods × seeds, timed side by side.
 
-Data flow is one way: scenario → data → method → FitResult → CSV rows (CONTRACT §4) →
-report. Every method gets identical data for a (scenario, variant, seed). Methods never
-time themselves: this module measures process CPU time with BLAS pinned to one thread,
-numba compiled beforehand (a warm-up call), repeats interleaved across methods, medians.
+Data flow is one way: scenario file → simulated data → method → FitResult → CSV rows
+(docs/results.md) → report. Every method gets identical data for a (scenario, variant,
+seed). Methods never time themselves: the first seed of each variant is timed here by the
+protocol of :mod:`idbench.timing`; the other seeds (Monte Carlo) are fitted serially, by
+joblib workers or by dask workers, each of which reads the scenario from its file (the
+cells carry the file's path, never a name that could resolve to another file).
+
+Nothing here knows a scenario by name: what a scenario runs is its [bench] table, what its
+report shows its [bench.report] table (:mod:`idbench.scenario`).
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
-import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .data import atomic_write
+from . import timing
 from .errors import InputError
+from .io import write_json, write_table
 from .method import get_method, registry
 from .problem import Problem
+from .scenario import (MANIFEST, PAPER_METHODS, bench_settings, digest, load,
+                       method_options, paper_ratio, paper_table1, ratio_claims, report_spec)
 from .simulate import find_scenario, simulate_outputs
-
-REFERENCE = Path(__file__).resolve().parent / "reference"
-DEFAULT_SCENARIOS = ("scalar-doublet",)
-PAPER_METHODS = ("smoothing-id", "filter-error-ml", "augmented-smoother")
 
 RUN_COLUMNS = ["scenario", "variant", "method", "seed", "converged", "iterations", "cost",
                "cpu_total_s", "cpu_gradient_s", "gradient_passes"]
 ESTIMATE_COLUMNS = ["scenario", "variant", "method", "seed", "parameter", "estimate", "crb",
-                    "truth"]
+                    "truth", "crb_method"]
 RATIO_COLUMNS = ["scenario", "variant", "measure", "method", "baseline", "ratio",
                  "paper_ratio"]
 TRACE_COLUMNS = ["scenario", "variant", "method", "seed", "iteration", "cost",
                  "cost_normalized"]
 TIMING_COLUMNS = ["scenario", "variant", "method", "measure", "median_s", "q25_s", "q75_s",
                   "repeats"]
+TABLE1_COLUMNS = ["variant", "parameter", "method", "estimate", "crb", "paper_estimate",
+                  "paper_crb", "scenario"]
+MODE_COLUMNS = ["scenario", "variant", "model", "kind", "value", "zeta"]
+X0_COLUMNS = ["scenario", "variant", "method", "seed", "maneuver", "state", "estimate",
+              "truth"]
+VALIDATION_COLUMNS = ["scenario", "variant", "maneuver", "model", "output", "time", "value"]
+CONTOUR_COLUMNS = ["scenario", "variant", "method", "param_x", "x", "param_y", "y", "cost"]
+ROW_KINDS = ("runs", "estimates", "trace", "ratios", "timing", "contours", "modes",
+             "validation", "initial_states")
+STUDIES = ("perf", "scaling")       # `idbench bench perf|scaling`: speed studies, not scenarios
+RATIO_METHOD = "smoothing-id"       # the numerator of every CPU ratio (the paper's method)
+
+
+class ScenarioChanged(RuntimeError):
+    """A worker found the scenario file edited since the campaign started."""
 
 
 @dataclass(frozen=True)
 class Cell:
-    """One identification: which scenario, variant, method and noise realization."""
+    """One identification: the scenario (its file's path, or a shipped scenario's name),
+    variant, method and noise realization; ``digest`` (optional) the file's hash when the
+    campaign started — a worker that finds the file changed refuses to fit."""
     scenario: str
     variant: str
     method: str
     seed: int
-
-
-def bench_settings(scenario):
-    """The scenario's [bench] table: methods, per-method options, repeats, Fig. 1 grid."""
-    return scenario.doc.get("bench", {})
-
-
-def method_options(scenario, method, variant=None):
-    """A method's options from the scenario's [bench.options.METHOD] (variant merged)."""
-    opts = scenario.settings(variant).get("bench", {}).get("options", {}).get(method.name, {})
-    return method.parse_options({k: str(v).lower() if isinstance(v, bool) else str(v)
-                                 for k, v in opts.items()})
+    digest: str = ""
 
 
 def run_cell(cell):
-    """Fit one cell (untimed except for its own process CPU); returns CSV rows."""
+    """Fit one cell (untimed except for its own process CPU); returns its CSV rows."""
     scenario = find_scenario(cell.scenario)
+    if cell.digest and digest(scenario.path) != cell.digest:
+        raise ScenarioChanged(f"{scenario.path}: the scenario file changed during the "
+                              "campaign (run it again)")
     method = get_method(cell.method)
     model = scenario.model(cell.variant)
     problem = Problem(model, scenario.simulate(cell.seed))
@@ -71,20 +81,24 @@ def run_cell(cell):
     with np.errstate(all="ignore"):
         result = method.fit(problem, options)
     cpu = time.process_time() - start
-    return rows_for(cell, scenario, model, result, cpu)
+    return rows_for(scenario, cell.variant, cell.method, cell.seed, model, result, cpu)
 
 
-def rows_for(cell, scenario, model, result, cpu_total, cpu_gradient=math.nan):
-    key = [cell.scenario, cell.variant, cell.method, cell.seed]
+def rows_for(scenario, variant, method, seed, model, result, cpu_total,
+             cpu_gradient=math.nan):
+    """The rows of one fit: runs, estimates, trace, initial_states."""
+    key = [scenario.name, variant, method, seed]
     truth = scenario.truth.theta_true
     run = key + [bool(result.converged), result.iterations, result.cost, cpu_total,
                  cpu_gradient, result.gradient_passes]
-    est = [key + [n, e, c, t] for n, e, c, t in
+    crb_method = getattr(result, "crb_method", "")
+    est = [key + [n, e, c, t, crb_method] for n, e, c, t in
            zip(model.names, result.estimates, result.crb,
                truth if truth is not None else [math.nan] * model.p)]
-    x0_truth = [np.asarray(s.get("initial_state", scenario.doc.get("simulation", {}).get(
-        "initial_state", [math.nan] * model.n)), float)
-        for s in scenario.doc.get("simulation", {}).get("maneuvers", [{}])]
+    sim = scenario.doc.get("simulation", {})
+    x0_truth = [np.asarray(s.get("initial_state", sim.get("initial_state",
+                                                          [math.nan] * model.n)), float)
+                for s in sim.get("maneuvers", [{}])]
     x0 = [key + [j, model.states[i], float(x[i]),
                  float(x0_truth[j][i]) if j < len(x0_truth) else math.nan]
           for j, x in enumerate(result.initial_states) for i in range(model.n)]
@@ -97,45 +111,33 @@ def rows_for(cell, scenario, model, result, cpu_total, cpu_gradient=math.nan):
     return {"runs": [run], "estimates": est, "trace": trace, "initial_states": x0}
 
 
-def _cpu(func, args, batch=1):
-    """Process CPU seconds of one ``func(*args)``, averaged over a batch of calls."""
-    t0 = time.process_time()
-    for _ in range(batch):
-        func(*args)
-    return (time.process_time() - t0) / batch
-
-
 def time_methods(scenario, variant, seed, methods, repeats, batch=None):
     """Median CPU seconds of one gradient (cost + gradient at the start values) and of the
-    whole identification, per method; repeats interleaved across methods (the order
-    rotates each repeat), after a warm-up that compiles every kernel."""
-    from threadpoolctl import threadpool_limits
+    whole identification, per method, by the protocol of :mod:`idbench.timing`: a warm-up
+    evaluation and fit of every method (the fit is the one reported), gradient samples in
+    batches of about 2 ms, repeats interleaved across methods (the order rotates by one
+    method each repeat), each call on a fresh problem built outside the clock. Returns
+    ({(method, measure): (median, q25, q75, repeats)}, {method: FitResult}, model)."""
     model = scenario.model(variant)
     dataset = scenario.simulate(seed)
     theta0 = model.theta0
     insts = {m: get_method(m) for m in methods}
     opts = {m: method_options(scenario, insts[m], variant) for m in methods}
-    samples = {(m, k): [] for m in methods for k in ("gradient", "total")}
-    results = {}
-    with threadpool_limits(limits=1), np.errstate(all="ignore"):
-        for m in methods:  # warm-up: numba compilation and caches
-            insts[m].evaluate(Problem(model, dataset), theta0, opts[m])
-            results[m] = insts[m].fit(Problem(model, dataset), opts[m])
-        batches = {}
-        for m in methods:
-            one = _cpu(insts[m].evaluate, (Problem(model, dataset), theta0, opts[m]))
-            batches[m] = batch or max(1, min(200, int(2e-3 / max(one, 1e-7))))
-        for r in range(repeats):
-            order = methods[r % len(methods):] + methods[:r % len(methods)]
-            for m in order:
-                samples[(m, "gradient")].append(_cpu(
-                    insts[m].evaluate, (Problem(model, dataset), theta0, opts[m]), batches[m]))
-                samples[(m, "total")].append(_cpu(insts[m].fit, (Problem(model, dataset),
-                                                                 opts[m])))
-    stats = {}
-    for (m, measure), xs in samples.items():
-        q = statistics.quantiles(xs, n=4) if len(xs) > 1 else [xs[0]] * 3
-        stats[(m, measure)] = (statistics.median(xs), q[0], q[2], len(xs))
+
+    def fresh(m, *extra):
+        return lambda: (Problem(model, dataset), *extra, opts[m])
+    gradient = {m: (insts[m].evaluate, fresh(m, theta0)) for m in methods}
+    total = {m: (insts[m].fit, fresh(m)) for m in methods}
+    jobs = {}
+    for m in methods:
+        jobs[(m, "gradient")], jobs[(m, "total")] = gradient[m], total[m]
+    with timing.one_thread():
+        timing.warm_up(gradient)
+        results = timing.warm_up(total)
+        batches = {(m, "gradient"): batch or timing.batch_size(*gradient[m]) for m in methods}
+        samples = timing.interleaved(jobs, repeats, batches,
+                                     groups=[[(m, "gradient"), (m, "total")] for m in methods])
+    stats = {k: (*timing.quartiles(xs), len(xs)) for k, xs in samples.items()}
     return stats, results, model
 
 
@@ -146,52 +148,6 @@ def iteration_cpu(result, gradient_cpu):
     not part of the paper's iteration (a Hessian for H_0 or for the CRB) are left out."""
     used = sum(v for k, v in result.passes.items() if not k.endswith("_hessian"))
     return gradient_cpu * used / max(result.gradient_passes, 1) / max(result.iterations, 1)
-
-
-def paper_claims(scenario):
-    """(measure, method, baseline[, variant]) → the paper's CPU ratio for a scenario
-    (reference/paper_claims.csv: §III for the scalar example, §V for the BO-105)."""
-    out = {}
-    with open(REFERENCE / "paper_claims.csv") as fh:
-        for row in csv.DictReader(fh):
-            claim = row["claim"]
-            for measure, tag in (("gradient", "gradient_cpu_ratio"), ("total", "total_cpu_ratio"),
-                                 ("iteration", "per_iteration_cpu_ratio")):
-                prefix = f"{tag} smoothing-id/"
-                if not claim.startswith(prefix):
-                    continue
-                base = claim[len(prefix):].split(" ")[0]
-                if scenario == "scalar-doublet" and "scalar" in claim:
-                    out[(measure, "smoothing-id", base)] = float(row["value"])
-                if scenario == "bo105-3211" and "BO-105" in claim:  # ML without x0
-                    out[(measure, "smoothing-id", base, "x0-fixed")] = float(row["value"])
-    return out
-
-
-def paper_table1():
-    with open(REFERENCE / "paper_table1.csv") as fh:
-        return {(r["variant"], r["parameter"], r["method"]): (float(r["estimate"]),
-                                                              float(r["crb"]))
-                for r in csv.DictReader(fh)}
-
-
-def _cell(v):
-    if isinstance(v, (bool, np.bool_)):
-        return str(bool(v))
-    if isinstance(v, (float, np.floating)):
-        return "" if math.isnan(v) else repr(float(v))
-    if isinstance(v, np.integer):
-        return int(v)
-    return v
-
-
-def write_csv(path, columns, rows):
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_cell(v) for v in row])
-    atomic_write(path, buf.getvalue())
 
 
 def contour_rows(scenario, methods):
@@ -229,7 +185,7 @@ def _continuous_A(model, theta):
 
 def modes_rows(scenario, variant, model, fits):
     """Eigenvalues of A (continuous time) for the truth, the start values and each method's
-    estimate: oscillatory pairs as (ω, ζ), real poles as (−λ, nan). Table 4."""
+    estimate: oscillatory pairs as (ω, ζ), real poles as (−λ, nan)."""
     models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
     rows = []
     for label, theta in models.items():
@@ -243,11 +199,11 @@ def modes_rows(scenario, variant, model, fits):
 
 
 def validation_rows(scenario, variant, model, fits, seed):
-    """Figs. 3–4: on the held-out validation maneuvers, the measured outputs and the
-    responses of the truth, the start model and each identified model, driven by the
-    measured inputs from the trim state (no process noise)."""
+    """On the held-out validation maneuvers, the measured outputs and the responses of the
+    truth, the start model and each identified model, driven by the measured inputs from
+    the trim state (no process noise)."""
     data = scenario.simulate(seed, which="validation")
-    outputs = scenario.doc.get("bench", {}).get("validation_outputs", list(model.outputs))
+    outputs = bench_settings(scenario).get("validation_outputs", list(model.outputs))
     idx = [model.outputs.index(o) for o in outputs]
     models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
     rows = []
@@ -271,11 +227,12 @@ def available(methods):
 
 def timed_variant(scenario, variant, methods, seed, repeats, claims):
     """Rows of the timed first seed of one variant: every method fitted on identical data,
-    CPU measured side by side, ratios against the paper, modes and validation responses."""
+    CPU measured side by side, ratios beside the paper's claims, modes and validation
+    responses (scenarios with validation maneuvers)."""
     rows = {k: [] for k in ROW_KINDS}
     stats, results, model = time_methods(scenario, variant, seed, methods, repeats)
     for m in methods:
-        out = rows_for(Cell(scenario.name, variant, m, seed), scenario, model, results[m],
+        out = rows_for(scenario, variant, m, seed, model, results[m],
                        stats[(m, "total")][0], stats[(m, "gradient")][0])
         for k, v in out.items():
             rows[k] += v
@@ -283,18 +240,17 @@ def timed_variant(scenario, variant, methods, seed, repeats, claims):
             med, q25, q75, n = stats[(m, measure)]
             rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
     per_iter = {m: iteration_cpu(results[m], stats[(m, "gradient")][0]) for m in methods}
+    si = RATIO_METHOD
     for measure in ("gradient", "total", "iteration"):
         for base_m in methods:
-            if base_m == "smoothing-id" or "smoothing-id" not in methods:
+            if base_m == si or si not in methods:
                 continue
             if measure == "iteration":
-                ratio = per_iter["smoothing-id"] / per_iter[base_m]
+                ratio = per_iter[si] / per_iter[base_m]
             else:
-                ratio = stats[("smoothing-id", measure)][0] / stats[(base_m, measure)][0]
-            paper = claims.get((measure, "smoothing-id", base_m, variant),
-                               claims.get((measure, "smoothing-id", base_m), math.nan))
-            rows["ratios"].append([scenario.name, variant, measure, "smoothing-id", base_m,
-                                   ratio, paper])
+                ratio = stats[(si, measure)][0] / stats[(base_m, measure)][0]
+            rows["ratios"].append([scenario.name, variant, measure, si, base_m, ratio,
+                                   paper_ratio(claims, measure, si, base_m, variant)])
     if scenario.doc.get("simulation", {}).get("validation"):
         fits = {m: results[m].estimates[:model.p] for m in methods}
         rows["modes"] += modes_rows(scenario, variant, model, fits)
@@ -302,28 +258,30 @@ def timed_variant(scenario, variant, methods, seed, repeats, claims):
     return rows
 
 
-def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None, dask=None):
-    """All rows of one scenario: timed first seed (interleaved) + Monte Carlo seeds.
-    With a ``store``, finished pieces are kept on disk and reused (``--resume``)."""
-    scenario = find_scenario(name)
+def run_scenario(spec, methods, seeds, jobs, repeats, progress=True, store=None, dask=None):
+    """All rows of one scenario (a shipped name, a path or a loaded Scenario): the timed
+    first seed of every variant + the Monte Carlo seeds. With a ``store``, finished pieces
+    are kept on disk and reused (``--resume``), keyed by the scenario file's content."""
+    scenario = spec if hasattr(spec, "doc") else load(spec)
     settings = bench_settings(scenario)
     seeds = seeds or int(settings.get("seeds", 1))
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
+    tag = (scenario.path, digest(scenario.path))
     store = store or Store(None)
     rows = {k: [] for k in ROW_KINDS}
-    rows["contours"] = store.cached(("contours", name, tuple(methods)),
+    rows["contours"] = store.cached(("contours", tag, tuple(methods)),
                                     lambda: contour_rows(scenario, methods))
-    claims = paper_claims(name)
+    claims = ratio_claims(report_spec(scenario))
     repeats = repeats or int(settings.get("repeats", 30))
     for variant in scenario.variants:
-        part = store.cached(("timed", name, variant, tuple(methods), base, repeats),
+        part = store.cached(("timed", tag, variant, tuple(methods), base, repeats),
                             lambda v=variant: timed_variant(scenario, v, methods, base,
                                                             repeats, claims))
         for k, v in part.items():
             rows[k] += v
-    cells = [Cell(scenario.name, v, m, base + i) for i in range(1, seeds) for v in
-             scenario.variants for m in methods]
+    cells = [Cell(scenario.path, v, m, base + i, tag[1]) for i in range(1, seeds)
+             for v in scenario.variants for m in methods]
     for out in run_cells(cells, jobs, progress, store, dask):
         for k, v in out.items():
             rows[k] += v
@@ -332,8 +290,9 @@ def run_scenario(name, methods, seeds, jobs, repeats, progress=True, store=None,
 
 def _dask_results(cells, address, jobs):
     """Results of ``run_cell`` over the cells, in order, computed by dask workers. The
-    workers import idbench (installed at the same path, so that methods/ and scenarios/
-    are found) and run one cell per task."""
+    workers import idbench (installed at the same path, so that the methods are found) and
+    read each cell's scenario from its file (same path on every worker) — one cell per
+    task."""
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -359,10 +318,6 @@ def _dask_results(cells, address, jobs):
             cluster.close()
 
 
-ROW_KINDS = ("runs", "estimates", "trace", "ratios", "timing", "contours", "modes",
-             "validation", "initial_states")
-
-
 class Store:
     """Finished pieces of a campaign, one JSON file each under DIR/.partial/ (written
     atomically), so that an interrupted ``idbench bench`` resumes where it stopped. A
@@ -373,8 +328,8 @@ class Store:
 
     def _path(self, key):
         import hashlib
-        digest = hashlib.sha1(repr(key).encode()).hexdigest()[:20]
-        return self.folder / f"{digest}.json"
+        d = hashlib.sha1(repr(key).encode()).hexdigest()[:20]
+        return self.folder / f"{d}.json"
 
     def get(self, key):
         if self.folder is None:
@@ -387,8 +342,7 @@ class Store:
 
     def put(self, key, value):
         if self.folder is not None:
-            import json
-            atomic_write(self._path(key), json.dumps(value, default=_json_default))
+            write_json(self._path(key), value)
         return value
 
     def cached(self, key, compute):
@@ -401,27 +355,21 @@ class Store:
             shutil.rmtree(self.folder)
 
 
-def _json_default(v):
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    if isinstance(v, np.bool_):
-        return bool(v)
-    raise TypeError(type(v).__name__)
+def _cell_key(c):
+    return ("cell", c.scenario, c.digest, c.variant, c.method, c.seed)
 
 
 def run_cells(cells, jobs, progress=True, store=None, dask=None):
     """Fit cells serially, with joblib (``jobs``) or on a dask.distributed cluster (``dask``:
     a scheduler address, or "local" for a LocalCluster of ``jobs`` worker processes); the
     same rows whatever the backend. Cells found in the ``store`` are not fitted again; each
-    fitted cell is stored as it finishes."""
+    fitted cell is stored as it finishes. The progress bar (20 cells or more) counts every
+    cell fitted, up to 100 %."""
     store = store or Store(None)
-    key = lambda c: ("cell", c.scenario, c.variant, c.method, c.seed)
-    done = {c: store.get(key(c)) for c in cells}
+    done = {c: store.get(_cell_key(c)) for c in cells}
     todo = [c for c in cells if done[c] is None]
     if todo:
         from tqdm import tqdm
-        bar = dict(total=len(todo), disable=not progress or len(todo) < 20, desc="fits",
-                   mininterval=2.0)
         if dask:
             results = _dask_results(todo, dask, jobs)
         elif jobs == 1:
@@ -430,45 +378,46 @@ def run_cells(cells, jobs, progress=True, store=None, dask=None):
             from joblib import Parallel, delayed
             results = Parallel(n_jobs=jobs, return_as="generator", batch_size=8)(
                 delayed(run_cell)(c) for c in todo)
-        for c, out in zip(todo, tqdm(results, **bar)):
-            done[c] = store.put(key(c), out)
+        with tqdm(total=len(todo), disable=not progress or len(todo) < 20, desc="fits",
+                  mininterval=2.0) as bar:
+            for c, out in zip(todo, results):
+                done[c] = store.put(_cell_key(c), out)
+                bar.update(1)
     return [done[c] for c in cells]
 
 
-def table1_rows(rows):
-    """Table 1 (paper §III): estimates and CRBs of the first seed, the paper's beside."""
+def table1_rows(rows, specs):
+    """The paper's Table 1 beside the estimates and CRBs of the first seed, for the
+    scenarios whose report declares the section ``table1``."""
     paper = paper_table1()
+    wanted = {s["name"] for s in specs if "table1" in s["sections"]}
     first = {}
     for r in rows["estimates"]:
-        scen, variant, method, seed, par, est, crb, _ = r
-        if scen != "scalar-doublet":
+        scen, variant, method, seed, par, est, crb = r[:7]
+        if scen not in wanted:
             continue
-        first.setdefault((variant, method), seed)
-        if seed == first[(variant, method)]:
+        first.setdefault((scen, variant, method), seed)
+        if seed == first[(scen, variant, method)]:
             pe, pc = paper.get((variant, par, method), (math.nan, math.nan))
-            yield [variant, par, method, est, crb, pe, pc]
+            yield [variant, par, method, est, crb, pe, pc, scen]
 
 
-def write_results(out, rows):
-    """CONTRACT §4 files, each written atomically."""
+def write_results(out, rows, specs=()):
+    """The files of docs/results.md, each written atomically, and the scenarios' report
+    declarations (scenarios.json) for ``idbench report``."""
     out = Path(out)
-    write_csv(out / "runs.csv", RUN_COLUMNS, rows["runs"])
-    write_csv(out / "estimates.csv", ESTIMATE_COLUMNS, rows["estimates"])
-    write_csv(out / "ratios.csv", RATIO_COLUMNS, rows["ratios"])
-    write_csv(out / "timing.csv", TIMING_COLUMNS, rows["timing"])
-    write_csv(out / "table1.csv", ["variant", "parameter", "method", "estimate", "crb",
-                                   "paper_estimate", "paper_crb"], list(table1_rows(rows)))
+    write_table(out / "runs.csv", RUN_COLUMNS, rows["runs"])
+    write_table(out / "estimates.csv", ESTIMATE_COLUMNS, rows["estimates"])
+    write_table(out / "ratios.csv", RATIO_COLUMNS, rows["ratios"])
+    write_table(out / "timing.csv", TIMING_COLUMNS, rows["timing"])
+    write_table(out / "table1.csv", TABLE1_COLUMNS, list(table1_rows(rows, specs)))
     write_trace(out / "trace.csv", rows["trace"])
-    for name, cols in (("modes", ["scenario", "variant", "model", "kind", "value", "zeta"]),
-                       ("initial_states", ["scenario", "variant", "method", "seed", "maneuver",
-                                           "state", "estimate", "truth"]),
-                       ("validation", ["scenario", "variant", "maneuver", "model", "output",
-                                       "time", "value"])):
+    for name, cols in (("modes", MODE_COLUMNS), ("initial_states", X0_COLUMNS),
+                       ("validation", VALIDATION_COLUMNS), ("contours", CONTOUR_COLUMNS)):
         if rows.get(name):
-            write_csv(out / f"{name}.csv", cols, rows[name])
-    if rows.get("contours"):
-        write_csv(out / "contours.csv", ["scenario", "variant", "method", "param_x", "x",
-                                         "param_y", "y", "cost"], rows["contours"])
+            write_table(out / f"{name}.csv", cols, rows[name])
+    if specs:
+        write_json(out / MANIFEST, {"scenarios": list(specs)}, indent=1)
 
 
 def write_trace(path, trace_rows):
@@ -479,15 +428,19 @@ def write_trace(path, trace_rows):
     extra = [k for k in extra if k.startswith("theta_")] + [k for k in extra
                                                             if k.startswith("grad_")]
     cols = TRACE_COLUMNS + extra
-    write_csv(path, cols, ([r.get(c, math.nan) for c in cols] for r in trace_rows))
+    write_table(path, cols, ([r.get(c, math.nan) for c in cols] for r in trace_rows))
 
 
-def run_bench(args):
-    """``idbench bench``: the scenarios given (default: the paper's) into ``args.output``.
+def default_scenarios():
+    """The shipped scenarios a bare ``idbench bench`` runs: those with
+    ``[bench] default = true``."""
+    from .simulate import list_scenarios
+    return [n for n in list_scenarios() if find_scenario(n).doc.get("bench", {}).get("default")]
 
-    Results are written only when the campaign is complete (each file atomically); with
-    ``--resume`` the pieces finished before an interruption (SIGINT, SIGTERM) are reused.
-    """
+
+def _check_args(args):
+    """Every input checked before anything runs or is written: options, methods, and each
+    scenario file (:func:`idbench.scenario.validate`); returns the loaded scenarios."""
     if args.seeds is not None and args.seeds < 1:
         raise InputError("option", "--seeds", "must be ≥ 1")
     if args.jobs < 1:
@@ -495,14 +448,33 @@ def run_bench(args):
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     for m in methods or []:
         get_method(m)
-    names = args.scenarios or list(DEFAULT_SCENARIOS)
-    special = {"perf", "scaling"}
-    for name in names:
-        if name not in special:
-            find_scenario(name)
+    names = args.scenarios or default_scenarios()
+    scenarios = [load(n) for n in names if n not in STUDIES]
+    seen = {}
+    for sc in scenarios:
+        if sc.name in seen and seen[sc.name] != sc.path:
+            raise InputError(sc.path, "name", f"scenario name {sc.name!r} is also the name "
+                             f"of {seen[sc.name]}: give one of them another name")
+        seen[sc.name] = sc.path
+    unique = list({sc.path: sc for sc in scenarios}.values())
+    return names, methods, unique
+
+
+def run_bench(args):
+    """``idbench bench``: the scenarios given (default: the shipped ones marked
+    ``default``) and the speed studies ``perf``, ``scaling`` into ``args.output``.
+
+    Every scenario file is checked first: an input error stops the command before anything
+    runs or is written (exit 2, one line). Results are written only when the campaign is
+    complete (each file atomically); with ``--resume`` the pieces finished before an
+    interruption (SIGINT, SIGTERM) are reused.
+    """
+    names, methods, scenarios = _check_args(args)
     out = Path(args.output)
+    existed = out.exists()
     store = Store(out / ".partial")
-    if not getattr(args, "resume", False):
+    resume = getattr(args, "resume", False)
+    if not resume:
         store.clear()
     import signal
 
@@ -511,24 +483,28 @@ def run_bench(args):
     previous = signal.signal(signal.SIGTERM, stop)
     try:
         rows = {k: [] for k in ROW_KINDS}
-        for name in names:
-            if name in special:
-                continue
-            part = run_scenario(name, methods, args.seeds, args.jobs,
+        for scenario in scenarios:
+            part = run_scenario(scenario, methods, args.seeds, args.jobs,
                                 repeats=5 if args.quick else None, store=store,
                                 dask=getattr(args, "dask", None))
             for k, v in part.items():
                 rows[k] += v
         if any(rows.values()):
-            write_results(out, rows)
+            write_results(out, rows, [report_spec(sc) for sc in scenarios])
         if "scaling" in names:
             from . import perf
             kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
             scaling = store.cached(("scaling", args.quick), lambda: perf.scaling(**kw))
-            write_csv(out / "scaling.csv", perf.SCALING_COLUMNS, scaling)
+            write_table(out / "scaling.csv", perf.SCALING_COLUMNS, scaling)
         if "perf" in names:
             from . import perf
             perf.run_perf(out, quick=args.quick)
+    except InputError:
+        if not resume:      # an input error leaves nothing behind (a resumed run's pieces stay)
+            store.clear()
+            if not existed and out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+        raise
     finally:
         signal.signal(signal.SIGTERM, previous)
     from .report import write_report

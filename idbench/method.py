@@ -57,6 +57,10 @@ COMMON_OPTIONS = {
     "max_iter": Option(int, 50, "iteration limit"),
     "tol": Option(float, None, "relative change of J that stops; default: the paper's rule "
                                  "(J unchanged in four significant digits)"),
+    "stop": Option(str, "paper", "when to stop: 'optimal' — the remaining Newton step is below "
+                   "1e-3 CRB in every parameter (converged means optimal); 'paper' — J "
+                   "unchanged in four significant digits (the paper's rule, or tol)",
+                   ("paper", "optimal")),
 }
 
 

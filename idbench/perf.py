@@ -12,8 +12,9 @@
   reached; the steady smoother's peak memory measured in a child process
   (:func:`peak_memory`).
 
-Timing protocol as the harness: process CPU, BLAS pinned to one thread, compiled first
-(a warm-up on a short record), repeats interleaved across implementations, medians.
+Timing protocol of :mod:`idbench.timing` (as the campaigns): process CPU, BLAS pinned to
+one thread, compiled first (a warm-up on a short record), repeats interleaved across
+implementations, medians.
 Implementations too slow for a size (the single-call time predicted from the last measured
 size, linear in N, above the budget) are extrapolated linearly from that size and marked
 ``extrapolated`` in perf.csv (hollow markers, dashed lines in perf.png).
@@ -24,18 +25,18 @@ import json
 import math
 import os
 import resource
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
+from . import timing
 from .data import Dataset, Maneuver, make_maneuver
+from .io import atomic_write, write_table
 from .method import get_method
 from .model import model_from_dict
 from .problem import Problem
@@ -89,7 +90,7 @@ def long_record(N, seed=7):
 
 
 def scalar_record(N, seed=7):
-    """N samples of the scalar truth (MATH §5: a = 0.9, h = 0.5, q = 0.01, r = 0.1) driven
+    """N samples of the scalar truth (docs/methods.md: a = 0.9, h = 0.5, q = 0.01, r = 0.1) driven
     by random ±1 steps held 10 samples, from x_0 = 0; seeded."""
     sc = find_scenario(SCALAR)
     truth = sc.truth
@@ -149,41 +150,20 @@ def _closed_loop(Phi, Gu, Gw, H, D, K, steps, w, v, u, z):
         x[:] = xn
 
 
-def _median(xs):
-    q = statistics.quantiles(xs, n=4) if len(xs) > 1 else [xs[0]] * 3
-    return statistics.median(xs), q[0], q[2]
-
-
-def time_evaluations(jobs, repeats):
-    """``jobs``: {label: (method, problem, θ, options)} → {label: (median, q25, q75)} of one
-    ``evaluate`` each, interleaved, after a warm-up."""
-    from threadpoolctl import threadpool_limits
-    samples = {k: [] for k in jobs}
-    with threadpool_limits(limits=1), np.errstate(all="ignore"):
-        for method, problem, theta, opts in jobs.values():
-            method.evaluate(problem, theta, opts)
-        for r in range(repeats):
-            keys = list(jobs)
-            keys = keys[r % len(keys):] + keys[:r % len(keys)]
-            for k in keys:
-                method, problem, theta, opts = jobs[k]
-                t0 = time.process_time()
-                method.evaluate(problem, theta, opts)
-                samples[k].append(time.process_time() - t0)
-    return {k: _median(v) for k, v in samples.items()}
+time_evaluations = timing.time_evaluations   # {label: (method, problem, θ, opts)} → quartiles
 
 
 # -- the machine's limit ---------------------------------------------------------------
 
 def peak_flops(n=2000, repeats=5):
     """Single-core peak estimate: the best of ``repeats`` single-threaded DGEMMs of two
-    n × n matrices (2n³ flops each; BLAS pinned to one thread), in flop/s."""
-    from threadpoolctl import threadpool_limits
+    n × n matrices (2n³ flops each; BLAS pinned to one thread), in flop/s. Wall clock:
+    the one measurement here that is not process CPU (a DGEMM is all CPU)."""
     rng = np.random.default_rng(0)
     A, B = rng.standard_normal((n, n)), rng.standard_normal((n, n))
     C = np.empty((n, n))
     best = math.inf
-    with threadpool_limits(limits=1):
+    with timing.one_thread():
         np.matmul(A, B, out=C)
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -329,22 +309,10 @@ def _calls(model, man):
 
 
 def time_calls(calls, counts):
-    """CPU seconds of ``counts[k]`` calls of each ``calls[k]``, interleaved (the order
-    rotates each round), BLAS pinned to one thread."""
-    from threadpoolctl import threadpool_limits
-    samples = {k: [] for k in counts}
-    rounds = max(counts.values(), default=0)
-    with threadpool_limits(limits=1), np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for r in range(rounds):
-            keys = list(counts)
-            keys = keys[r % len(keys):] + keys[:r % len(keys)]
-            for k in keys:
-                if len(samples[k]) < counts[k]:
-                    t0 = time.process_time()
-                    calls[k]()
-                    samples[k].append(time.process_time() - t0)
-    return samples
+    """CPU seconds of ``counts[k]`` calls of each zero-argument ``calls[k]``, interleaved
+    (the order rotates each round), BLAS pinned to one thread (:mod:`idbench.timing`)."""
+    with timing.one_thread():
+        return timing.interleaved({k: (calls[k], ()) for k in counts}, counts)
 
 
 def _exact_steps(model, man):
@@ -431,13 +399,10 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
         d = _dims(model)
         warm = _calls(model, record(WARMUP_N))
         pred = {}
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
-            warnings.simplefilter("ignore")
+        with timing.one_thread():
+            timing.warm_up({k: (f, ()) for k, f in warm.items()})
             for k, f in warm.items():
-                f()
-                t0 = time.process_time()
-                f()
-                pred[k] = (time.process_time() - t0) / WARMUP_N   # s per sample
+                pred[k] = timing.cpu_seconds(f) / WARMUP_N   # s per sample
         last = {}
         for N in sizes:
             man = record(N)
@@ -455,7 +420,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
             for k in calls:
                 f = flops(k, d, N, E)
                 if samples.get(k):
-                    med, q25, q75 = _median(samples[k])
+                    med, q25, q75 = timing.quartiles(samples[k])
                     last[k] = (N, med)
                     pred[k] = med / N
                     extrap, reps = False, len(samples[k])
@@ -481,14 +446,12 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
 def run_perf(out, quick=False, sizes=None, memory_sizes=None, budget=None):
     """``idbench bench perf [--quick]``: perf.csv, perf.png and perf.md into ``out``.
     ``--quick``: N = 1e4 only (about a minute at most)."""
-    from .harness import write_csv
     out = Path(out)
     sizes = sizes or (QUICK_SIZES if quick else SIZES)
     memory_sizes = memory_sizes or (QUICK_MEMORY_SIZES if quick else MEMORY_SIZES)
     rows, peak = perf_rows(sizes, memory_sizes, quick=quick, budget=budget)
-    write_csv(out / "perf.csv", PERF_COLUMNS, rows)
+    write_table(out / "perf.csv", PERF_COLUMNS, rows)
     _figure(out / "perf.png", rows, peak)
-    from .data import atomic_write
     atomic_write(out / "perf.md", summary(rows, peak, PEAK_N_QUICK if quick else PEAK_N))
     return rows
 

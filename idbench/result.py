@@ -37,6 +37,7 @@ class FitResult:
     message: str = ""
     options: dict = field(default_factory=dict)
     crb_method: str = ""        # how the CRBs were obtained (e.g. "BFGS matrix (paper eq. 36)")
+    optimality: float = math.nan   # remaining Newton step at θ̂ in CRB units (max over θ)
 
     def __post_init__(self):
         if self.converged and not np.all(np.isfinite(self.estimates)):
@@ -62,6 +63,7 @@ class FitResult:
                            for n, e, c in zip(self.names, self.estimates, self.crb)},
             "initial_states": [[num(v) for v in x] for x in self.initial_states],
             "crb_method": self.crb_method,
+            "optimality": num(self.optimality),
             "passes": {k: int(v) for k, v in self.passes.items()},
             "message": self.message,
         }

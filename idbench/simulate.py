@@ -115,7 +115,7 @@ class Scenario:
 
 
 def simulate_outputs(system, u, x0, rng):
-    """z_k = H x_k + D u_k + v_k with x_{k+1} = Φx_k + Γu u_k + Γw w_k (MATH §1);
+    """z_k = H x_k + D u_k + v_k with x_{k+1} = Φx_k + Γu u_k + Γw w_k (docs/methods.md);
     ``rng`` None: the deterministic response (w = v = 0)."""
     N = u.shape[0]
     n, q, m = system.Phi.shape[0], system.Gamma_w.shape[1], system.H.shape[0]
@@ -143,17 +143,22 @@ def _merge(doc, overrides):
 
 
 def find_scenario(name):
-    """A scenario by name (scenarios/NAME.toml) or path."""
+    """A scenario by name (scenarios/NAME.toml) or path; its ``path`` is absolute, so that
+    whoever loads it again (a worker process, a dask worker) reads the same file."""
     path = Path(name)
     if not path.suffix and (SCENARIO_DIR / f"{name}.toml").exists():
         path = SCENARIO_DIR / f"{name}.toml"
-    if not path.exists():
+    if not path.is_file():
         raise InputError(name, "", f"no such scenario (known: {', '.join(list_scenarios())})")
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+    except OSError as exc:
+        raise InputError(path, "", f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "", "not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, "", f"TOML syntax: {exc}") from None
-    return Scenario(doc.get("name", path.stem), str(path), doc)
+    return Scenario(str(doc.get("name", path.stem)), str(path.resolve()), doc)
 
 
 def list_scenarios():

@@ -56,12 +56,15 @@ def test_cost_without_minimum_is_not_converged_and_names_the_runaways():
 
 
 def test_singular_information_gives_infinite_crb_not_a_crash():
-    """d multiplies an input that is zero throughout: J does not depend on it."""
+    """b and d multiply inputs that are zero throughout: J does not depend on them. Their
+    CRB is null (infinite) and the message names them; c keeps its finite bound."""
     model = gains_model(extra=True)
     data = gains_data(model, inputs=False)
     si = get_method("smoothing-id")
     res = si.fit(Problem(model, data), si.parse_options({"crb": "hessian", "max_iter": "5"}))
-    assert not np.all(np.isfinite(res.crb)) and "not positive definite" in res.message
+    assert np.isinf(res.crb[[0, 2]]).all() and np.isfinite(res.crb[1])
+    assert "no information on b, d: CRB null" in res.message
+    assert res.to_json()["parameters"]["d"]["crb"] is None
     ml = get_method("filter-error-ml")
     res = ml.fit(Problem(model, data), ml.parse_options({"steady_state": "true",
                                                        "max_iter": "5"}))

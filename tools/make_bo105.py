@@ -24,6 +24,12 @@ RIGID = ["u", "v", "w", "p", "q", "r"]
 KINEMATIC = {("X", "q"): -W0, ("X", "r"): V0, ("Y", "p"): W0, ("Y", "r"): -U0,
              ("Z", "p"): -V0, ("Z", "q"): U0}
 ONE = 'one = { design = "step", amplitude = 1.0 }'   # the constant bias input
+REPORT_INTRO = ("Truth = the paper's Smoothing column (Tables 2–3); start = the DLR column; "
+                "four 3211 maneuvers identified at once. Our estimate ± CRB is from one "
+                "simulated realization, so it is compared with the truth, not with the "
+                "paper's numbers.")
+PAPER_CLAIM = ("per_iteration_cpu_ratio smoothing-id/filter-error-ml (BO-105; ML without "
+               "initial conditions)")              # a row of reference/paper_claims.csv
 SENSORS = {"k_u": (1.0, 0.98), "k_v": (1.0, 1.03), "k_w": (1.0, 1.02),
            "b_p": (0.0, 0.004), "b_q": (0.0, -0.003)}   # (start, truth)
 
@@ -164,6 +170,34 @@ max_iter = 50
 
 [variants.x0-estimated.bench.options.filter-error-ml]
 estimate_initial_state = true
+
+# What `idbench report` shows for this scenario, beside the CPU ratios, timings and
+# iteration counts every scenario gets. Claims: rows of idbench/reference/paper_claims.csv.
+[bench.report]
+title = "BO-105 helicopter (paper §V), simulated from the reconstructed model"
+intro = "''' + REPORT_INTRO + '''"
+sections = ["estimates", "within-3crb", "modes", "validation", "ratios"]
+claims = [
+  { claim = "''' + PAPER_CLAIM + '''", variants = ["x0-fixed"] },
+]
+
+[bench.report.titles]
+estimates = "Tables 2–3: derivatives"
+within-3crb = "Fraction of identified parameters within 3 CRB of the truth (goal ≥ 0.90)"
+modes = "Table 4: modes (continuous-time eigenvalues)"
+validation = "Validation (Figs. 3–4): doublets on each axis, model driven by the measured inputs"
+ratios = "CPU ratios on the BO-105 (paper: 0.11 per iteration, ML without initial conditions)"
+
+[bench.report.estimates]   # the paper's Tables 2-3 beside the estimates
+reference = "bo105_derivatives.csv"
+key = "derivative"
+columns = { ames = "Ames", dlr = "DLR (start)", smoothing = "paper Smoothing" }
+start = false
+
+[bench.report.modes]       # the paper's Table 4: the modes to find among the eigenvalues
+reference = "bo105_modes.csv"
+column = "smoothing"
+label = "paper Smoothing"
 '''
     (ROOT / "idbench" / "scenarios" / "bo105-3211.toml").write_text(text)
 
