@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-BENCH ?= scalar-doublet scalar-multi bo105-3211 scaling perf
+BENCH ?= scalar-doublet scalar-multi bo105-3211 consistency scaling perf
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \

@@ -47,7 +47,7 @@ VALIDATION_COLUMNS = ["scenario", "variant", "maneuver", "model", "output", "tim
 CONTOUR_COLUMNS = ["scenario", "variant", "method", "param_x", "x", "param_y", "y", "cost"]
 ROW_KINDS = ("runs", "estimates", "trace", "ratios", "timing", "contours", "modes",
              "validation", "initial_states")
-STUDIES = ("perf", "scaling")       # `idbench bench perf|scaling`: speed studies, not scenarios
+STUDIES = ("perf", "scaling", "consistency")   # `idbench bench STUDY`: studies, not scenarios
 RATIO_METHOD = "smoothing-id"       # the numerator of every CPU ratio (the paper's method)
 
 
@@ -462,7 +462,8 @@ def _check_args(args):
 
 def run_bench(args):
     """``idbench bench``: the scenarios given (default: the shipped ones marked
-    ``default``) and the speed studies ``perf``, ``scaling`` into ``args.output``.
+    ``default``) and the studies ``perf``, ``scaling`` (speed) and ``consistency`` (bias
+    against N) into ``args.output``.
 
     Every scenario file is checked first: an input error stops the command before anything
     runs or is written (exit 2, one line). Results are written only when the campaign is
@@ -496,6 +497,14 @@ def run_bench(args):
             kw = dict(ps=(2, 10, 58), Ns=(250, 1000), repeats=2) if args.quick else {}
             scaling = store.cached(("scaling", args.quick), lambda: perf.scaling(**kw))
             write_table(out / "scaling.csv", perf.SCALING_COLUMNS, scaling)
+        if "consistency" in names:
+            from . import consistency as cs
+            study = cs.QUICK if args.quick else cs.STUDY
+            rows_c = store.cached(("consistency", args.quick),
+                                  lambda: cs.run(study, jobs=args.jobs or 1))
+            write_table(out / "consistency.csv", cs.COLUMNS, rows_c)
+            write_table(out / "consistency_summary.csv", cs.SUMMARY_COLUMNS,
+                        cs.summarize(rows_c))
         if "perf" in names:
             from . import perf
             perf.run_perf(out, quick=args.quick)

@@ -68,7 +68,7 @@ class Results:
     figures made from them."""
 
     FILES = ("runs", "estimates", "ratios", "table1", "trace", "contours", "timing", "modes",
-             "validation", "initial_states", "scaling")
+             "validation", "initial_states", "scaling", "consistency_summary")
 
     def __init__(self, folder):
         self.folder = Path(folder)
@@ -623,6 +623,51 @@ def _scaling_section(res):
     return out + ["![scaling.png](scaling.png)", ""]
 
 
+def _consistency_section(res):
+    """Bias and RMSE in CRB units against N (consistency_summary.csv) and its figure."""
+    cs = res.consistency_summary
+    plt = _plt()
+    out = ["## Consistency: bias against the record length", "",
+           "The scalar model of the paper's §III (a = 0.9, h = 0.5, q = 0.01, r = 0.1, known "
+           "x_0), a random ±1 input held 10 samples, every method at a tight tolerance "
+           "(relative change of J below 1e-10; steady-state recursions beyond 128 samples). "
+           "Bias = mean over seeds of θ̂ − θ, in units of the exact likelihood's CRB at that "
+           "N (smoothing-ml's median Hessian CRB), ± its standard error. J* (smoothing-id, "
+           "the augmented smoother) is the joint MAP of states and parameters: its bias does "
+           "not shrink with N while the CRB does (docs/methods.md §7).", ""]
+    header = ["method", "N", "seeds"] + [f"{p} bias/CRB" for p in sorted(cs.parameter.unique())] \
+        + [f"{p} RMSE/CRB" for p in sorted(cs.parameter.unique())]
+    rows = []
+    for (m, N), g in cs.groupby(["method", "N"], sort=True):
+        g = g.set_index("parameter").sort_index()
+        rows.append([m, int(N), int(g.seeds.iloc[0])]
+                    + [f"{b:+.2f} ± {s:.2f}" for b, s in zip(g.bias_over_crb,
+                                                             g.bias_se_over_crb)]
+                    + [f"{r:.2f}" for r in g.rmse_over_crb])
+    out += [_table(header, rows), ""]
+    pars = sorted(cs.parameter.unique())
+    fig, axes = plt.subplots(1, len(pars), figsize=(5 * len(pars), 3.8), squeeze=False)
+    styles = ["o-", "s--", "^-.", "v:", "D-"]
+    for ax, par in zip(axes[0], pars):
+        for i, (m, g) in enumerate(cs[cs.parameter == par].groupby("method")):
+            g = g.sort_values("N")
+            shift = 1.0 + 0.06 * (i - 1.5)      # methods that coincide stay visible
+            ax.errorbar(g.N * shift, g.bias_over_crb, yerr=g.bias_se_over_crb,
+                        fmt=styles[i % len(styles)], capsize=3, label=m, ms=5)
+        ax.set_xscale("log")
+        ax.axhline(0.0, color="0.3", lw=0.8)
+        for y in (-1.0, 1.0):
+            ax.axhline(y, color="0.6", lw=0.8, ls="--")
+        ax.set_xlabel("samples N")
+        ax.set_ylabel(f"bias of {par} / CRB")
+        ax.set_title(f"{par}: mean error ± s.e., in CRB units (±1 dashed)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(res.folder / "consistency.png", dpi=110)
+    plt.close(fig)
+    return out + ["![consistency.png](consistency.png)", ""]
+
+
 def _perf_section(folder):
     perf_md = folder / "perf.md"
     if not perf_md.exists():
@@ -640,7 +685,8 @@ def write_report(folder):
     folder holds no results (no runs.csv, scaling.csv or perf.csv) or a file is malformed."""
     from .errors import InputError
     folder = Path(folder)
-    if not any((folder / f).exists() for f in ("runs.csv", "scaling.csv", "perf.csv")):
+    if not any((folder / f).exists() for f in ("runs.csv", "scaling.csv", "perf.csv",
+                                                "consistency_summary.csv")):
         raise InputError(folder, "runs.csv", "no results here (run idbench bench first)")
     try:
         _write_report(folder)
@@ -669,5 +715,7 @@ def _write_report(folder):
     lines += _iterations_section(res, specs)
     if res.scaling is not None and len(res.scaling):
         lines += _scaling_section(res)
+    if res.consistency_summary is not None and len(res.consistency_summary):
+        lines += _consistency_section(res)
     lines += _perf_section(folder)
     atomic_write(folder / "REPORT.md", "\n".join(lines))
