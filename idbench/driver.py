@@ -447,6 +447,7 @@ def build_result(method, objective, run, crb_method=None):
                      initial_states=x0s,
                      message=message, options=dict(objective.options),
                      optimality=run.optimality,
+                     bounds=tuple(b[:p] for b in objective.bounds()),
                      crb_method=crb_method or run.crb_method or objective.curvature_label)
 
 

@@ -88,7 +88,8 @@ def rows_for(scenario, variant, method, seed, model, result, cpu_total,
              cpu_gradient=math.nan):
     """The rows of one fit: runs, estimates, trace, initial_states."""
     key = [scenario.name, variant, method, seed]
-    truth = scenario.truth.theta_true
+    # a variant may add parameters (e.g. noise covariances) with their own true values
+    truth = model.theta_true if model.theta_true is not None else scenario.truth.theta_true
     run = key + [bool(result.converged), result.iterations, result.cost, cpu_total,
                  cpu_gradient, result.gradient_passes]
     crb_method = getattr(result, "crb_method", "")
@@ -265,6 +266,8 @@ def run_scenario(spec, methods, seeds, jobs, repeats, progress=True, store=None,
     scenario = spec if hasattr(spec, "doc") else load(spec)
     settings = bench_settings(scenario)
     seeds = seeds or int(settings.get("seeds", 1))
+    per_variant = {v: available(methods or scenario.settings(v).get("bench", {}).get(
+        "methods", settings.get("methods", PAPER_METHODS))) for v in scenario.variants}
     methods = available(methods or settings.get("methods", PAPER_METHODS))
     base = int(scenario.doc.get("simulation", {}).get("seed", 0))
     tag = (scenario.path, digest(scenario.path))
@@ -274,14 +277,15 @@ def run_scenario(spec, methods, seeds, jobs, repeats, progress=True, store=None,
                                     lambda: contour_rows(scenario, methods))
     claims = ratio_claims(report_spec(scenario))
     repeats = repeats or int(settings.get("repeats", 30))
-    for variant in scenario.variants:
-        part = store.cached(("timed", tag, variant, tuple(methods), base, repeats),
-                            lambda v=variant: timed_variant(scenario, v, methods, base,
-                                                            repeats, claims))
+    for variant in scenario.variants:   # a variant may name its own methods
+        vm = per_variant[variant]
+        part = store.cached(("timed", tag, variant, tuple(vm), base, repeats),
+                            lambda v=variant, vm=vm: timed_variant(scenario, v, vm, base,
+                                                                   repeats, claims))
         for k, v in part.items():
             rows[k] += v
     cells = [Cell(scenario.path, v, m, base + i, tag[1]) for i in range(1, seeds)
-             for v in scenario.variants for m in methods]
+             for v in scenario.variants for m in per_variant[v]]
     for out in run_cells(cells, jobs, progress, store, dask):
         for k, v in out.items():
             rows[k] += v

@@ -38,12 +38,13 @@ class FitResult:
     options: dict = field(default_factory=dict)
     crb_method: str = ""        # how the CRBs were obtained (e.g. "BFGS matrix (paper eq. 36)")
     optimality: float = math.nan   # remaining Newton step at θ̂ in CRB units (max over θ)
+    bounds: tuple = ()             # (lower, upper) of θ, when the method had bounds
 
     def __post_init__(self):
         if self.converged and not np.all(np.isfinite(self.estimates)):
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "non-finite estimates; " + self.message)
-        away = runaway(self.trace, self.names)
+        away = runaway(self.trace, self.names, self.bounds)
         if away:
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "no minimum: parameters run away ("
@@ -72,13 +73,17 @@ class FitResult:
 RUNAWAY = 1e3
 
 
-def runaway(trace, names):
+def runaway(trace, names, bounds=()):
     """Parameters that grew by more than RUNAWAY times their start scale (max(|θ₀|, 1)) or
     shrank below 1/RUNAWAY of a nonzero start: the mark of a cost with no minimum (e.g. an
-    input gain and an output gain free together)."""
+    input gain and an output gain free together). A parameter that ends on one of its
+    ``bounds`` (lower, upper) is held there, not running away."""
     if len(trace) < 2:
         return []
     t0, t1 = np.abs(trace[0].theta), np.abs(trace[-1].theta)
     grew = t1 > RUNAWAY * np.maximum(t0, 1.0)
     shrank = (t0 > 0) & (t1 < t0 / RUNAWAY)
+    if len(bounds) == 2:
+        end = trace[-1].theta
+        shrank &= ~((end == bounds[0]) | (end == bounds[1]))
     return [n for n, bad in zip(names, grew | shrank) if bad]

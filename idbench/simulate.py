@@ -20,7 +20,8 @@ SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenari
 # -- input designs ------------------------------------------------------------------------
 
 def input_design(spec, N, where):
-    """One input channel: doublet, 3211, step, pulse, sweep, zero or explicit values."""
+    """One input channel: doublet, 3211, step, pulse, sweep, random-steps (±amplitude held
+    ``width`` samples, signs drawn with the design's own ``seed``), zero or explicit values."""
     if not isinstance(spec, dict) or "design" not in spec:
         raise InputError(where, "design", "an input needs a 'design'")
     kind = spec["design"]
@@ -43,6 +44,12 @@ def input_design(spec, N, where):
         pattern = [(N - start, 1.0)]
     elif kind == "pulse":
         pattern = [(int(spec.get("width", 1)), 1.0)]
+    elif kind == "random-steps":
+        w = max(int(spec.get("width", 10)), 1)
+        rng = np.random.default_rng(int(spec.get("seed", 0)))
+        signs = rng.choice([-1.0, 1.0], size=(N - start) // w + 1)
+        u[start:] = amp * np.repeat(signs, w)[:N - start]
+        return u
     elif kind == "sweep":
         t = np.arange(N - start)
         f0, f1 = float(spec.get("f0", 0.01)), float(spec.get("f1", 0.2))
