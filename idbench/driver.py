@@ -19,6 +19,7 @@ not computed from a formula) and build the :class:`~idbench.result.FitResult`
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,6 +115,7 @@ class Objective:
     curvature_label = ""         # how the CRB is described in results (crb_method)
     cost_floor = None            # a known lower bound of the cost (0 for a sum of squares)
     accept_ties = False          # step control accepts a trial with an equal merit
+    driver = None                # the objective's own choice of driver (None: the method's)
 
     def __init__(self, problem, options):
         self.problem = problem
@@ -162,6 +164,18 @@ class Objective:
     def initial_states(self, point):
         """x̂_0 of every maneuver at the answer (may be empty)."""
         return ()
+
+    has_hessian = False          # hessian() below is implemented
+    hessian_label = "Hessian by central differences of the exact gradient"
+
+    def hessian(self, x):
+        """The exact Hessian at x, for objectives with ``has_hessian`` (else the driver
+        takes central differences of the gradient)."""
+        return None
+
+    def final_curvature(self, point):
+        """The curvature that judges the answer and gives its CRB (default: the point's)."""
+        return point.curvature
 
     # -- Gauss–Newton hooks (defaults: d = −M⁻¹g inside the bounds) -------------------
     def direction(self, point, lo, hi):
@@ -320,8 +334,8 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             break
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
-    crb, opt, optimal, said = verdict(point.curvature, point.gradient, objective.names,
-                                      objective.curvature_label or "curvature")
+    crb, opt, optimal, said = verdict(objective.final_curvature(point), point.gradient,
+                                      objective.names, objective.curvature_label or "curvature")
     if stop == "optimal" and converged and optimal:
         message = said
     else:
@@ -329,6 +343,23 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
         message += "; " + said
     return Run(point, point.x, converged, it, trace, message, gradient_passes, crb,
                optimality=opt)
+
+
+@contextmanager
+def hessian_passes(problem):
+    """Passes made inside are counted as KIND_hessian: they serve a Hessian (for H_0 or the
+    CRB), not the iterations (the benchmark's per-iteration CPU leaves them out)."""
+    saved = dict(problem.passes)
+    try:
+        yield
+    finally:
+        for kind in list(problem.passes):
+            extra = problem.passes[kind] - saved.get(kind, 0)
+            if extra and not kind.endswith("_hessian"):
+                problem.passes[kind] -= extra
+                problem.passes[kind + "_hessian"] += extra
+                if not problem.passes[kind]:
+                    del problem.passes[kind]
 
 
 def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="identity",
@@ -360,29 +391,29 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
         last[x.tobytes()] = pt
         return pt.cost, pt.gradient
 
-    def gradient_or_nan(x):  # for a finite-difference Hessian: passes counted as KIND_hessian
-        saved = dict(problem.passes)
-        pt = safely(objective.evaluate, x)
-        for kind in list(problem.passes):
-            extra = problem.passes[kind] - saved.get(kind, 0)
-            if extra and not kind.endswith("_hessian"):
-                problem.passes[kind] -= extra
-                problem.passes[kind + "_hessian"] += extra
-                if not problem.passes[kind]:
-                    del problem.passes[kind]
+    def gradient_or_nan(x):  # for a finite-difference Hessian
+        with hessian_passes(problem):
+            pt = safely(objective.evaluate, x)
         return pt.gradient if pt is not None else np.full(objective.size, np.nan)
+
+    def exact_hessian(x):   # the objective's own Hessian, else central differences
+        with hessian_passes(problem):
+            hess = safely(objective.hessian, x)
+        if hess is None and not objective.has_hessian:
+            return hessian_by_differences(gradient_or_nan, x)
+        return hess if hess is not None else np.full((objective.size,) * 2, np.nan)
 
     H0 = None
     x0 = objective.start()
     if initial_hessian == "differences":
-        H0 = inverse_hessian_guess(hessian_by_differences(gradient_or_nan, x0))
+        H0 = inverse_hessian_guess(exact_hessian(x0))
     bounds = objective.bounds()
     qn = quasi_newton(evaluate, x0, max_iter, tol if stop == "paper" or tol is not None
                       else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor)
     trace, iterations, updates = list(qn.trace), qn.iterations, qn.updates
     hess = None
     if stop == "optimal" or crb == "hessian":
-        hess = hessian_by_differences(gradient_or_nan, qn.theta)
+        hess = exact_hessian(qn.theta)
     for _ in range(POLISH_ROUNDS if stop == "optimal" else 0):
         opt = optimality(hess, qn.gradient)[1]
         if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
@@ -393,7 +424,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
                   for t in qn.trace[1:]]
         iterations += qn.iterations
         updates += qn.updates
-        hess = hessian_by_differences(gradient_or_nan, qn.theta)
+        hess = exact_hessian(qn.theta)
     point = last.get(qn.theta.tobytes()) or safely(objective.evaluate, qn.theta)
     message, converged, opt = qn.message, qn.converged, math.nan
     if hess is not None:
@@ -417,7 +448,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
         point = Point(qn.theta, qn.cost, qn.gradient)
     return Run(point, qn.theta, converged, iterations, trace, message, measured[0], bounds,
                "BFGS matrix (paper eq. 36; approximate)" if crb == "bfgs"
-               else "Hessian by central differences of the exact gradient", opt)
+               else objective.hessian_label, opt)
 
 
 def curvature_crb(objective, point, message):
@@ -454,13 +485,14 @@ def build_result(method, objective, run, crb_method=None):
 def drive(method, objective, options):
     """Run ``method.driver`` on the objective and build the FitResult."""
     stop = options.get("stop", "paper")
-    if method.driver == "gauss-newton":
+    driver = objective.driver or method.driver
+    if driver == "gauss-newton":
         run = gauss_newton(objective, options["max_iter"], options["tol"], stop)
-    elif method.driver == "quasi-newton":
+    elif driver == "quasi-newton":
         run = quasi_newton_run(objective, options["max_iter"], options["tol"],
                                crb=options.get("crb", "bfgs"),
                                initial_hessian=options.get("initial_hessian", "identity"),
                                stop=stop)
     else:
-        raise ValueError(f"{method.name}: unknown driver {method.driver!r}")
+        raise ValueError(f"{method.name}: unknown driver {driver!r}")
     return build_result(method, objective, run)

@@ -76,7 +76,7 @@ def run_cell(cell):
     method = get_method(cell.method)
     model = scenario.model(cell.variant)
     problem = Problem(model, scenario.simulate(cell.seed))
-    options = method_options(scenario, method, cell.variant)
+    options = method_options(scenario, method, cell.variant, label=cell.method)
     start = time.process_time()
     with np.errstate(all="ignore"):
         result = method.fit(problem, options)
@@ -123,7 +123,7 @@ def time_methods(scenario, variant, seed, methods, repeats, batch=None):
     dataset = scenario.simulate(seed)
     theta0 = model.theta0
     insts = {m: get_method(m) for m in methods}
-    opts = {m: method_options(scenario, insts[m], variant) for m in methods}
+    opts = {m: method_options(scenario, insts[m], variant, label=m) for m in methods}
 
     def fresh(m, *extra):
         return lambda: (Problem(model, dataset), *extra, opts[m])
@@ -165,7 +165,7 @@ def contour_rows(scenario, methods):
     rows = []
     for m in methods:
         method = get_method(m)
-        opts = method_options(scenario, method, variant)
+        opts = method_options(scenario, method, variant, label=m)
         for v1 in np.linspace(lo1, hi1, int(k1)):
             for v2 in np.linspace(lo2, hi2, int(k2)):
                 theta = model.theta0.copy()
@@ -222,8 +222,10 @@ def validation_rows(scenario, variant, model, fits, seed):
 
 
 def available(methods):
+    """The methods (or "METHOD/LABEL" bench labels) whose method can run here."""
     reg = registry()
-    return [m for m in methods if m in reg and reg[m].cls is not None]
+    return [m for m in methods if m.split("/", 1)[0] in reg
+            and reg[m.split("/", 1)[0]].cls is not None]
 
 
 def timed_variant(scenario, variant, methods, seed, repeats, claims):
@@ -241,17 +243,20 @@ def timed_variant(scenario, variant, methods, seed, repeats, claims):
             med, q25, q75, n = stats[(m, measure)]
             rows["timing"].append([scenario.name, variant, m, measure, med, q25, q75, n])
     per_iter = {m: iteration_cpu(results[m], stats[(m, "gradient")][0]) for m in methods}
-    si = RATIO_METHOD
-    for measure in ("gradient", "total", "iteration"):
-        for base_m in methods:
-            if base_m == si or si not in methods:
-                continue
-            if measure == "iteration":
-                ratio = per_iter[si] / per_iter[base_m]
-            else:
-                ratio = stats[(si, measure)][0] / stats[(base_m, measure)][0]
-            rows["ratios"].append([scenario.name, variant, measure, si, base_m, ratio,
-                                   paper_ratio(claims, measure, si, base_m, variant)])
+    subjects = [m for m in methods if m.split("/", 1)[0] == RATIO_METHOD]
+    for si in subjects:            # the paper's BFGS and any other labelled variant of it
+        for measure in ("gradient", "total", "iteration"):
+            for base_m in methods:
+                if base_m in subjects:
+                    continue
+                if measure == "iteration":
+                    ratio = per_iter[si] / per_iter[base_m]
+                else:
+                    ratio = stats[(si, measure)][0] / stats[(base_m, measure)][0]
+                paper = (paper_ratio(claims, measure, si, base_m, variant) if si == RATIO_METHOD
+                         else math.nan)
+                rows["ratios"].append([scenario.name, variant, measure, si, base_m, ratio,
+                                       paper])
     if scenario.doc.get("simulation", {}).get("validation"):
         fits = {m: results[m].estimates[:model.p] for m in methods}
         rows["modes"] += modes_rows(scenario, variant, model, fits)

@@ -214,8 +214,8 @@ def get_method(name):
             raise InputError("option", "--method", f"{name} must define exactly one method "
                              f"(found {len(entries)})")
         entry = entries[0]
-    else:
-        entry = registry().get(name)
+    else:       # "BASE/LABEL": method BASE under a label of the benchmark's (own options)
+        entry = registry().get(name.split("/", 1)[0])
     if entry is None:
         known = ", ".join(sorted(k for k, e in registry().items() if e.cls))
         raise InputError("option", "--method", f"unknown method {name!r} (known: {known})")

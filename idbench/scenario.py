@@ -124,18 +124,19 @@ def validate(scenario):
     from .method import registry
     reg = registry()
     for m in methods:
-        if m not in reg:
+        if m.split("/", 1)[0] not in reg:
             raise InputError(src, "bench.methods", f"unknown method {m!r} (known: "
                              f"{', '.join(sorted(reg))})")
     for v in scenario.variants:
         opts = _table(src, bench_settings(scenario, v), "options", "bench.options")
         for m in opts:
-            if m not in reg:
+            base = m.split("/", 1)[0]
+            if base not in reg:
                 raise InputError(src, f"bench.options.{m}", "not a known method")
-            if reg[m].cls is None:
+            if reg[base].cls is None:
                 continue
             try:
-                method_options(scenario, reg[m].cls(), v)
+                method_options(scenario, reg[base].cls(), v, label=m)
             except InputError as exc:
                 raise InputError(src, f"bench.options.{m}.{exc.field}", exc.message) from None
     grid = _table(src, bench, "grid", "bench.grid")
@@ -161,9 +162,14 @@ def validate(scenario):
     return scenario
 
 
-def method_options(scenario, method, variant=None):
-    """A method's options from the scenario's [bench.options.METHOD] (variant merged)."""
-    opts = bench_settings(scenario, variant or None).get("options", {}).get(method.name, {})
+def method_options(scenario, method, variant=None, label=None):
+    """A method's options from the scenario's [bench.options.METHOD] (variant merged); a
+    bench label "METHOD/NAME" (the same method run twice, e.g. "smoothing-id/newton") takes
+    [bench.options."METHOD/NAME"] over them."""
+    tables = bench_settings(scenario, variant or None).get("options", {})
+    opts = dict(tables.get(method.name, {}))
+    if label and label != method.name:
+        opts.update(tables.get(label, {}))
     return method.parse_options({k: str(v).lower() if isinstance(v, bool) else str(v)
                                  for k, v in opts.items()})
 

@@ -147,23 +147,33 @@ inputs = {{ d_{c} = {{ design = "doublet", amplitude = 4.0, width = 20, start = 
     text += '''
 # What `idbench bench bo105-3211` runs. ML keeps the initial states at x̄0 = 0 in x0-fixed
 # (the paper's 11 % comparison) and estimates them (48 more parameters) in x0-estimated;
-# smoothing-id estimates them through the smoother in both.
+# smoothing-id estimates them through the smoother in both. smoothing-id is the paper's
+# BFGS (from the inverse Hessian at the start: 58 parameters), smoothing-id/newton the
+# Newton variant (exact Hessian from the tangent pass); filter-error-ml and the Newton
+# variant stop when the remaining Newton step is below 1e-3 CRB (stop = "optimal").
 [bench]
-methods = ["smoothing-id", "filter-error-ml"]
+methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton"]
 repeats = 2
 seeds = 5
 validation_outputs = ["p_m", "q_m"]
 
 [bench.options.smoothing-id]
 steady_state = true
+optimizer = "bfgs"
 initial_hessian = "differences"
 crb = "hessian"
+stop = "paper"
 tol = 1e-8
 max_iter = 300
 
+[bench.options."smoothing-id/newton"]
+optimizer = "newton"
+stop = "optimal"
+max_iter = 50
+
 [bench.options.filter-error-ml]
 steady_state = true
-tol = 1e-8
+stop = "optimal"
 max_iter = 50
 
 [variants.x0-fixed]

@@ -1,16 +1,26 @@
-"""Smoothing identification (the paper's §II, §IV; MATH §2).
+"""Smoothing identification (the paper's §II, §IV; docs/methods.md §2, §9).
 
 One backward-information-filter / forward-smoother pass per maneuver gives J* and, through
-the envelope theorem (paper eq. 7), the gradient for every parameter at once; θ is updated
-by the rank-two (BFGS) quasi-Newton method from H_0 = I (eq. 10, App. B) — the shared
-driver ``quasi-newton`` (idbench.driver), which also gives the CRB: the final BFGS matrix
-(eq. 36) or, with ``crb=hessian``, the Hessian by central differences of this gradient.
+the envelope theorem (paper eq. 7), the gradient for every parameter at once.
+
+* ``optimizer=newton`` (default): Newton steps with the exact Hessian of J* from the
+  tangent pass (docs/methods.md §9: the derivatives of the smoothed states for all p
+  parameters through the same gains, one backward sweep with p right-hand sides; the
+  Gauss–Newton / variable-projection matrix where the Hessian is indefinite), on the shared
+  Gauss–Newton driver with step halving; CRB = sqrt(diag(∇²J*⁻¹)) at the answer.
+* ``optimizer=bfgs``: the paper's rank-two (BFGS) quasi-Newton update from H_0 = I (eq. 10,
+  App. B) on the shared quasi-Newton driver; CRB from the final BFGS matrix (eq. 36,
+  ``crb=bfgs``: approximate) or from the exact Hessian (``crb=hessian``).
+
+Passes: ``smoother`` += 1 per maneuver per evaluation; a Newton evaluation adds one
+``tangent`` pass per maneuver; passes made for a CRB or H_0 count as ``*_hessian``.
 """
 import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.method import Method, Option
 from idbench.smoother import gradient_matrices, smooth
+from idbench.tangent import problem_hessian
 
 
 def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
@@ -45,15 +55,22 @@ NO_MINIMUM_IN_NOISE = ("J* has no minimum in the noise covariances (J* → 0 as 
 
 
 class SmoothingObjective(Objective):
-    """J_T(θ) and its envelope-theorem gradient; x̂_0 of every maneuver kept with the point."""
+    """J_T(θ) and its envelope-theorem gradient; x̂_0 of every maneuver kept with the point;
+    with Newton steps also the exact Hessian (tangent pass) as the curvature."""
     cost_floor = 0.0          # J_T is a sum of squares: Polyak's first step
+    has_hessian = True
+    hessian_label = "exact Hessian of J* (tangent pass)"
+    curvature_label = "exact Hessian of J* (tangent pass)"
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
         refuse_noise_parameters(problem, "smoothing-id", NO_MINIMUM_IN_NOISE)
         self.steady = options["steady_state"]
+        newton = options.get("optimizer", "bfgs") == "newton"
+        self.driver = "gauss-newton" if newton else "quasi-newton"
+        self.curvature = "hessian" if newton else "none"
 
-    def evaluate(self, x, curvature=True):
+    def trial(self, x):
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
         x0s = []
         J, g = cost_and_gradient(self.problem, x, self.steady, keep=x0s)
@@ -61,26 +78,41 @@ class SmoothingObjective(Objective):
             raise ObjectiveError("smoother cannot be computed")
         return Point(x, J, g, data=tuple(x0s))
 
-    trial = evaluate
+    def evaluate(self, x, curvature=True):
+        if self.curvature == "none" or not curvature:
+            return self.trial(x)
+        x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
+        cv = problem_hessian(self.problem, x, self.steady)
+        matrix, _ = cv.newton()      # the Hessian, or Gauss–Newton where it is indefinite
+        return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + (cv.hessian,))
+
+    def hessian(self, x):
+        return problem_hessian(self.problem, np.asarray(x, dtype=float), self.steady,
+                               gauss_newton=False).hessian
+
+    def final_curvature(self, point):
+        return point.data[-1]        # the exact Hessian judges the answer
 
     def initial_states(self, point):
-        return point.data
+        return point.data[:len(self.problem.dataset.maneuvers)]
 
 
 class SmoothingIdentification(Method):
     name = "smoothing-id"
-    summary = "smoothing identification: one smoother pass gives all gradients; BFGS (paper)"
+    summary = ("smoothing identification: one smoother pass gives all gradients; Newton "
+               "steps from the tangent pass, or the paper's BFGS")
     driver = "quasi-newton"
     options = {
-        "steady_state": Option(bool, False, "use the steady-state smoother (S∞ from the DARE)"),
-        "crb": Option(str, "bfgs", "Cramér–Rao bound from the final BFGS matrix (paper eq. 36) "
-                      "or from the Hessian by central differences of the exact gradient",
-                      ("bfgs", "hessian")),
+        "steady_state": Option(bool, False, "freeze the smoother's gains once the backward "
+                               "Riccati recursion has converged (exact to 1e-13)"),
+        "optimizer": Option(str, "bfgs", "Newton steps with the exact Hessian (tangent pass) "
+                            "or the paper's rank-two BFGS update", ("newton", "bfgs")),
+        "crb": Option(str, "bfgs", "Cramér–Rao bound from the final BFGS matrix (paper eq. 36; "
+                      "approximate) or from the exact Hessian (tangent pass); Newton always "
+                      "uses the exact Hessian", ("bfgs", "hessian")),
         "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
-                                  "(the paper) or the inverse of the Hessian by central "
-                                  "differences of the exact gradient at the start (2p passes; "
-                                  "far fewer iterations when p is large)",
-                                  ("identity", "differences")),
+                                  "(the paper) or the inverse of the exact Hessian at the "
+                                  "start", ("identity", "differences")),
     }
 
     def objective(self, problem, options):

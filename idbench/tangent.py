@@ -1,0 +1,713 @@
+"""The tangent pass: the exact Hessian of the concentrated cost J*(θ) (docs/methods.md §9).
+
+With s = (x_0, w_0 … w_{N−2}) and J(s, θ) = ½‖A(θ)s − b(θ)‖², the smoother gives
+ŝ(θ) = argmin_s J and J*(θ) = J(ŝ, θ), its gradient by the envelope theorem (paper eq. 7,
+:func:`idbench.smoother.gradient_matrices`), and
+
+    ∇²J* = J_θθ − J_θs (AᵀA)⁻¹ J_sθ   at ŝ,      ∂ŝ/∂θ = −(AᵀA)⁻¹ J_sθ.
+
+In state-space form ½dθᵀ∇²J*dθ is the minimum of the second variation of the smoother's
+Lagrangian — a smoothing problem with the *same* Φ, Γw, H, Q, R, P_0 (the same AᵀA, hence
+the same backward-information-filter gains) and new data, linear in dθ (rows: one per
+parameter i):
+
+    X_{k+1} = Φ X_k + Γw δw_k + F_k,        F_k = ∂_iΦ x̂_k + ∂_iΓu u_k + ∂_iΓw ŵ_k,
+    ½X_0ᵀP_0⁻¹X_0 + ½Σ δw_kᵀQ⁻¹δw_k + ½Σ (H X_k + E_k)ᵀR̃_k(H X_k + E_k)
+        + Σ ℓx_kᵀX_k + ℓw_kᵀδw_k + ½Σ_X ⟨G_X, ∂²X[dθ, dθ]⟩,
+    E_k = ∂_iH x̂_k + ∂_iD u_k,   ℓx_k = ∂_iΦᵀλ_{k+1} − ∂_iHᵀr_k,   ℓw_k = ∂_iΓwᵀλ_{k+1},
+
+(λ_N = 0) whose minimizer is X = ∂x̂/∂θ·dθ, δw = ∂ŵ/∂θ·dθ. Its value follows from the
+backward information filter alone, V_k(X) = ½XᵀS_kX − Y_kᵀX + ½dθᵀΠ_kdθ, Y_k (n × p) and
+Π_k (p × p) carried along with the nominal gains (:func:`_sweep`):
+
+    ∇²J* = Π_0 − Y_0ᵀ(S_0 + P_0⁻¹)⁻¹Y_0 + Σ_X ⟨G_X, ∂²X⟩       (Y_0 term absent, x_0 known).
+
+Without ℓx, ℓw (and the ∂²X term) the same recursion gives the variable-projection
+Gauss–Newton matrix J_redᵀJ_red, J_red = (I − A(AᵀA)⁻¹Aᵀ)∂_θr (the value of
+min ½‖Aδs + ∂_θr dθ‖², positive semi-definite): the sweep carries 2p columns, [exact |
+Gauss–Newton]. ∂x̂/∂θ, ∂ŵ/∂θ come from one forward pass over the stored Y when asked for.
+
+Cost: one Riccati recursion (the smoother's, with its steady-state freezing rule; its gains
+are stored per exact step or shared once frozen) and one backward sweep whose only
+sequential part is Y_k = Y_{k+1}T_kᵀ + B_k, T_k = Φᵀ(I − ΓwK_B)ᵀ — one (p × n)(n × n + q)
+product per sample; the right-hand sides B_k (from the nominal signals and the jacobians,
+premultiplied by the frozen gains), the whitened innovations and every sum over time are
+matrix products over chunks of the record (BLAS 3). Memory O(chunk·p·n) besides the
+Riccati's stored gains (S, C⁻¹, K_BΦ, [Tᵀ | ΓwL] per exact step, one set for all frozen
+steps) and N·p·n for the tangents when asked for.
+
+The second derivatives of the model matrices (:func:`second_term`) are exact: expression
+Hessians of the parse trees and, in continuous time, the second Fréchet derivative of the
+zero-order hold through one block ``expm_frechet`` per parameter.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from scipy.linalg import cho_factor, cho_solve, expm_frechet
+
+from .expr import affine_form
+from .kernels import cholesky_inplace, cholesky_solve_inplace
+from .smoother import (FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices,
+                       smooth)
+
+CHUNK = 256                 # samples per block of matrix products
+MANY_PATTERNS = 32          # more measurement patterns: Σ E R̃ Eᵀ by chunks, not by pattern
+MATS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
+
+
+# -- compiled loops --------------------------------------------------------------------
+
+@njit(cache=True)
+def _gains(Phi, Gw, Qinv, W, pat, full, tol, S_st, Ci_st, KBPhi_st, TG_st, sslot):
+    """Backward Riccati recursion of the information filter (the smoother's), k = N−1 … 0,
+    storing per slot the gains of transition k−1:
+
+        S = S_{k|k},  C = Q⁻¹ + ΓwᵀSΓw,  C⁻¹,  K_B = C⁻¹ΓwᵀS,  K_BΦ,  T = Φᵀ(I − ΓwK_B)ᵀ,
+        S_{k−1|k} = T S Φ,
+
+    Tᵀ into the first n columns of ``TG_st``.
+
+    ``sslot[k]`` is the slot of S_{k|k}; transition k uses the slot of sample k+1. With
+    ``tol`` > 0 the gains freeze as in :func:`idbench.kernels.backward_information` (two
+    fully measured samples whose S differ by less than tol·max|S|); frozen samples share
+    slot 0 until a sample not fully measured. Returns the slots used, −1 out of room."""
+    N, n, q = pat.shape[0], Phi.shape[0], Gw.shape[1]
+    room = S_st.shape[0]
+    S = np.zeros((n, n))
+    Sprev = np.zeros((n, n))
+    Sfrz_pred = np.zeros((n, n))
+    SG = np.zeros((n, q))
+    C = np.zeros((q, q))
+    Ci = np.zeros((q, q))
+    TS = np.zeros((n, n))
+    KB = np.zeros((q, n))
+    frozen = False
+    have_prev = False
+    used = 1
+    for k in range(N - 1, -1, -1):
+        p = pat[k]
+        if frozen and p != full:
+            frozen = False
+            have_prev = False
+            S[:, :] = Sfrz_pred
+        if frozen:
+            sslot[k] = 0
+            continue
+        if p >= 0:
+            for i in range(n):
+                for j in range(n):
+                    S[i, j] += W[p, i, j]
+        if used >= room:
+            return -1
+        sl = used
+        used += 1
+        S_st[sl] = S
+        sslot[k] = sl
+        if k == 0:
+            break
+        for i in range(n):
+            for a in range(q):
+                s = 0.0
+                for j in range(n):
+                    s += S[i, j] * Gw[j, a]
+                SG[i, a] = s
+        for a in range(q):
+            for b in range(q):
+                s = Qinv[a, b]
+                for j in range(n):
+                    s += Gw[j, a] * SG[j, b]
+                C[a, b] = s
+        if q > 0:
+            if not cholesky_inplace(C, q):
+                return -2
+            for a in range(q):
+                for b in range(q):
+                    Ci[a, b] = 1.0 if a == b else 0.0
+            cholesky_solve_inplace(C, q, Ci)
+            for a in range(q):
+                for b in range(a):
+                    s = 0.5 * (Ci[a, b] + Ci[b, a])
+                    Ci[a, b] = s
+                    Ci[b, a] = s
+        Ci_st[sl] = Ci
+        for a in range(q):                      # K_B = C⁻¹(SΓw)ᵀ
+            for j in range(n):
+                s = 0.0
+                for b in range(q):
+                    s += Ci[a, b] * SG[j, b]
+                KB[a, j] = s
+        for a in range(q):
+            for j in range(n):
+                s = 0.0
+                for l in range(n):
+                    s += KB[a, l] * Phi[l, j]
+                KBPhi_st[sl, a, j] = s
+        for i in range(n):                      # T = Φᵀ − (K_BΦ)ᵀΓwᵀ
+            for j in range(n):
+                s = Phi[j, i]
+                for a in range(q):
+                    s -= KBPhi_st[sl, a, i] * Gw[j, a]
+                TG_st[sl, j, i] = s
+        converged = False
+        if tol > 0.0 and p == full:
+            if have_prev:
+                diff = 0.0
+                big = 0.0
+                for i in range(n):
+                    for j in range(n):
+                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
+                        big = max(big, abs(S[i, j]))
+                converged = diff <= tol * big
+            Sprev[:, :] = S
+            have_prev = True
+        else:
+            have_prev = False
+        if converged:
+            S_st[0] = S_st[sl]
+            Ci_st[0] = Ci_st[sl]
+            KBPhi_st[0] = KBPhi_st[sl]
+            TG_st[0] = TG_st[sl]
+        for i in range(n):                      # S_{k−1|k} = T S Φ, symmetrized
+            for j in range(n):
+                s = 0.0
+                for l in range(n):
+                    s += TG_st[sl, l, i] * S[l, j]
+                TS[i, j] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = 0.0
+                for l in range(n):
+                    s += TS[i, l] * Phi[l, j]
+                S[i, j] = s
+        for i in range(n):
+            for j in range(i):
+                S[i, j] = S[j, i]
+        if converged:
+            Sfrz_pred[:, :] = S
+            frozen = True
+    return used
+
+
+@njit(cache=True)
+def _chain_backward(M, slots, add, badd, out, wb):
+    """Backward over a chunk, t = c−1 … 0 (``out`` has c+1 rows, the last one given):
+    V = out[t+1] @ M[slots[t]] with M = [T_kᵀ | ΓwL_k] (C_k⁻¹ = L_kL_kᵀ), then
+
+        out[t] = V[:, :n] + add[t]          (Y_k = Y_{k+1}T_kᵀ + B_k),
+        wb[:, t] = V[:, n:] + badd[t]       (β_kL_k, the whitened innovations)."""
+    c, P, n = add.shape
+    w = M.shape[2]
+    V = np.empty((P, w))
+    for t in range(c - 1, -1, -1):
+        np.dot(out[t + 1], M[slots[t]], V)
+        for j in range(P):
+            for i in range(n):
+                out[t, j, i] = V[j, i] + add[t, j, i]
+            for i in range(n, w):
+                wb[j, t, i - n] = V[j, i] + badd[t, j, i - n]
+
+
+@njit(cache=True)
+def _chain_forward(M, slots, add, out):
+    """out[t+1] = out[t] @ M[slots[t]] + add[t] for t = 0 … c−1 (out has c+1 rows)."""
+    c, P, n = add.shape
+    V = np.empty((P, n))
+    for t in range(c):
+        np.dot(out[t], M[slots[t]], V)
+        for j in range(P):
+            for i in range(n):
+                out[t + 1, j, i] = V[j, i] + add[t, j, i]
+
+
+# -- products over a chunk -------------------------------------------------------------
+
+def _rmul(X, mats, slots):
+    """X[t] @ mats[slots[t]] for every row t of the chunk: one product when the slot is
+    the same throughout (frozen gains, one measurement pattern), batched otherwise."""
+    c, r, k = X.shape
+    if c == 0:
+        return np.zeros((0, r, mats.shape[2]))
+    s0 = slots[0]
+    if np.all(slots == s0):
+        return (X.reshape(c * r, k) @ mats[s0]).reshape(c, r, -1)
+    return np.matmul(X, mats[slots])
+
+
+@dataclass(frozen=True)
+class Curvature:
+    """J*, its gradient, exact Hessian and Gauss–Newton matrix (docs/methods.md §9).
+
+    ``G`` the gradient matrices (``Phi`` … ``D``) of the cost (α-weighted sums for a
+    dataset); ``dx`` (p, N, n) = ∂x̂/∂θ_i and ``dw`` (p, N−1, q) = ∂ŵ/∂θ_i when asked for
+    (one maneuver). Unpacks as ``J, grad, hessian, gauss_newton``.
+    """
+    cost: float
+    grad: np.ndarray
+    hessian: np.ndarray
+    gauss_newton: np.ndarray
+    G: dict = field(repr=False)
+    dx: np.ndarray | None = field(default=None, repr=False)
+    dw: np.ndarray | None = field(default=None, repr=False)
+    initial_states: tuple = ()       # the smoothed x̂_0 of each maneuver
+
+    def __iter__(self):
+        return iter((self.cost, self.grad, self.hessian, self.gauss_newton))
+
+    def newton(self):
+        """(matrix, name) for a Newton step: the exact Hessian where it is positive
+        definite (Cholesky succeeds), otherwise the Gauss–Newton matrix."""
+        try:
+            np.linalg.cholesky(self.hessian)
+            return self.hessian, "hessian"
+        except np.linalg.LinAlgError:
+            if self.gauss_newton is None:
+                raise
+            return self.gauss_newton, "gauss-newton"
+
+
+def _pull(jac, G):
+    """Σ_X ⟨G_X, ∂X/∂θ_i⟩ with dense jacobians (p, rows, cols)."""
+    return sum(np.tensordot(jac[k], G[k], axes=([1, 2], [0, 1])) for k in MATS)
+
+
+class _Gains:
+    """The stored Riccati quantities by slot, arranged for the row-vector sweeps."""
+
+    def __init__(self, system, W, pat, full, steady):
+        Phi, Gw = system.Phi, system.Gamma_w
+        n, q, N = Phi.shape[0], Gw.shape[1], pat.shape[0]
+        Qinv = (cho_solve(cho_factor(system.Q), np.eye(q)) if q else np.zeros((0, 0)))
+        Qinv = 0.5 * (Qinv + Qinv.T)
+        tol = FREEZE_TOL if steady else 0.0
+        room = min(N + 1, STEADY_ROOM) if steady else N + 1
+        while True:
+            S = np.zeros((room, n, n))
+            Ci = np.zeros((room, q, q))
+            KBPhi = np.zeros((room, q, n))
+            TG = np.zeros((room, n, n + q))
+            sslot = np.zeros(N, dtype=np.int64)
+            used = _gains(Phi, Gw, Qinv, W, pat, full, tol, S, Ci, KBPhi, TG, sslot)
+            if used == -2:
+                raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
+            if used >= 0:
+                break
+            room = N + 1
+        S, Ci, KBPhi, TG = S[:used], Ci[:used], KBPhi[:used], TG[:used]
+        self.S, self.Ci, self.KBPhi = S, Ci, KBPhi
+        safe = Ci.copy()
+        safe[~np.any(Ci.reshape(used, -1), axis=1)] = np.eye(q)      # unused slot 0
+        self.Lc = np.linalg.cholesky(safe) if q else safe            # C⁻¹ = L Lᵀ
+        TG[:, :, n:] = np.matmul(Gw, self.Lc)                        # [T_kᵀ | ΓwL_k]
+        self.TG = TG
+        self.Tt = TG[:, :, :n]
+        self.Gw = Gw
+        self.sslot = sslot
+        tsl = np.empty(N, dtype=np.int64)                            # transition k: S_{k+1}
+        tsl[:-1] = sslot[1:]
+        tsl[-1] = sslot[-1]
+        self.tslot = tsl
+        self.S0 = S[sslot[0]]
+
+    def forward_maps(self):
+        """T, (K_BΦ)ᵀ, K_Bᵀ = SΓwC⁻¹, (C⁻¹Γwᵀ)ᵀ by slot: what the forward pass needs."""
+        tr = (0, 2, 1)
+        Kwt = np.matmul(self.Gw, self.Ci)
+        return (np.ascontiguousarray(self.Tt.transpose(tr)),
+                np.ascontiguousarray(self.KBPhi.transpose(tr)),
+                np.ascontiguousarray(np.matmul(self.S, Kwt)), Kwt)
+
+
+def hessian(system, jacobians, maneuver, x0bar, P0inv, x0_known=False, steady=False,
+            second=None, gauss_newton=True, tangents=False):
+    """J*, ∇θJ*, the exact Hessian ∇²J* and the Gauss–Newton matrix of one maneuver.
+
+    ``jacobians``: the dict of ``model.system(θ, jacobians=True)`` (∂X/∂θ, (p, rows, cols)
+    for X = Phi, Gamma_u, Gamma_w, H, D). ``second``: optional callable G ↦ (p, p) adding
+    Σ_X ⟨G_X, ∂²X/∂θ_i∂θ_j⟩ (:func:`second_term`; None: matrices affine in θ).
+    ``gauss_newton`` False skips the Gauss–Newton matrix (half the columns; None in the
+    result). ``tangents``: also return ∂x̂/∂θ and ∂ŵ/∂θ (one forward sweep more). x̄_0,
+    P_0⁻¹ (None: diffuse), ``x0_known`` and ``steady`` as :func:`idbench.smoother.smooth`;
+    no prior on θ here (:func:`dataset_hessian` adds it). Cost: one
+    smoother pass, one Riccati recursion and one backward sweep with p (2p) columns
+    (docs/methods.md §9). Returns a :class:`Curvature`.
+    """
+    sm = smooth(system, maneuver, x0bar, P0inv, steady=steady, x0_known=x0_known)
+    G = gradient_matrices(sm, maneuver.u)
+    jac = {k: np.asarray(jacobians[k], dtype=float) for k in MATS}
+    grad = _pull(jac, G)
+    Hs, GN, dx, dw = _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady,
+                            gauss_newton, tangents)
+    if second is not None:
+        S2 = second(G)
+        Hs = Hs + 0.5 * (S2 + S2.T)
+    return Curvature(float(sm.cost), grad, Hs, GN, G, dx, dw, (sm.x[0].copy(),))
+
+
+def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tangents):
+    """The tangent problems' backward sweep and the value of the second variation
+    (module docstring): H = Π_0 − Y_0(S_0 + P_0⁻¹)⁻¹Y_0ᵀ, accumulated as
+
+        Π = Σ_k F_kS_{k+1}F_kᵀ − Y_{k+1}F_kᵀ − F_kY_{k+1}ᵀ − β_kC_k⁻¹β_kᵀ + Σ_k E_kR̃_kE_kᵀ,
+        β_k = (Y_{k+1} − F_kS_{k+1})Γw − ℓw_k       (rows: one per parameter),
+
+    the sums over k as products over chunks of the record. Columns 0…p−1 carry the data of
+    the exact Hessian (F, E, ℓx, ℓw), columns p…2p−1 those of the Gauss–Newton matrix
+    (F, E). A chunk whose gains are frozen and whose samples share one measurement pattern
+    takes its right-hand sides straight from the nominal signals (jacobians premultiplied
+    by the frozen gains); the others form F, E, ℓ first."""
+    Phi, Gw, H = system.Phi, system.Gamma_w, system.H
+    u = maneuver.u
+    N, n, q, m, nu = u.shape[0], Phi.shape[0], Gw.shape[1], H.shape[0], u.shape[1]
+    p = jac["Phi"].shape[0]
+    groups = 2 if gauss_newton else 1      # columns [exact | Gauss–Newton]
+    P = groups * p
+    nz = n + nu + q
+    pat, masks = maneuver.patterns
+    W, _, Rt = pattern_matrices(H, system.R, masks)
+    fullp = np.flatnonzero(masks.all(axis=1))
+    gains = _Gains(system, W, pat, int(fullp[0]) if fullp.size else -2, steady)
+    # R̃_p and R̃_pH by pattern, with a zero slot (the last) for samples without data
+    Rz = np.concatenate([Rt, np.zeros((1, m, m))])
+    RH = np.matmul(Rz, H)
+    psl = np.where(pat >= 0, pat, Rz.shape[0] - 1).astype(np.int64)
+
+    # nominal rows: z_k = [x̂ u ŵ], [x̂ u], λ_{k+1}, [λ_{k+1} r_k]  (λ_N = 0, ŵ_{N−1} = 0)
+    Z = np.zeros((N, nz))
+    Z[:, :n], Z[:, n:n + nu], Z[:N - 1, n + nu:] = sm.x, u, sm.w
+    XU = Z[:, :n + nu]
+    L1 = np.zeros((N, n))
+    L1[:N - 1] = sm.lam[1:]
+    LR = np.concatenate([L1, sm.r], axis=1)
+    # jacobians arranged so that each piece of data is one product per chunk:
+    # F_k = z_k JF, E_k = [x̂ u]_k JE, ℓx_k = [λ_{k+1} r_k] JLx, ℓw_k = λ_{k+1} JLw (rows)
+    dPhi, dGu, dGw, dH, dD = (jac[k] for k in MATS)
+    JF3 = np.ascontiguousarray(np.concatenate([dPhi, dGu, dGw], axis=2).transpose(2, 0, 1))
+    JE3 = np.ascontiguousarray(np.concatenate([dH, dD], axis=2).transpose(2, 0, 1))
+    JLx3 = np.ascontiguousarray(np.concatenate([dPhi, -dH], axis=1).transpose(1, 0, 2))
+    JLw3 = np.ascontiguousarray(dGw.transpose(1, 0, 2))
+    JF, JE = JF3.reshape(nz, p * n), JE3.reshape(n + nu, p * m)
+    JLx, JLw = JLx3.reshape(n + m, p * n), JLw3.reshape(n, p * q)
+
+    def data(k0, k1):
+        c = k1 - k0
+        Fr = (Z[k0:k1] @ JF).reshape(c, p, n)
+        if k1 == N:
+            Fr[-1] = 0.0                       # no transition after the last sample
+        Er = (XU[k0:k1] @ JE).reshape(c, p, m)
+        Lx = (LR[k0:k1] @ JLx).reshape(c, p, n)
+        Lw = (L1[k0:k1] @ JLw).reshape(c, p, q)
+        return Fr, Er, Lx, Lw
+
+    bounds = list(range(0, N, CHUNK)) + [N]
+    chunks = list(zip(bounds[:-1], bounds[1:]))
+    patterns = np.unique(psl)
+    many = patterns.size > MANY_PATTERNS
+    ZLR = np.concatenate([Z, LR], axis=1)
+    ZL1 = np.concatenate([Z, L1], axis=1)
+    fast = {}
+
+    def frozen_maps(s0, pid):
+        """Frozen gains, one pattern: B_k = [z_k λ_{k+1} r_k] JBf (exact columns), z_k JBa
+        (Gauss–Newton columns); (β_k − Y_{k+1}Γw)L = [z_k λ_{k+1}] J0f, z_k J0a."""
+        key = (int(s0), int(pid))
+        if key not in fast:
+            JFS = np.matmul(JF3, gains.S[s0])                        # F S = z (JF S)
+            JBa = -np.matmul(JFS, gains.Tt[s0])
+            JBa[:n + nu] -= np.matmul(JE3, RH[pid])
+            JBc = -JLx3.copy()
+            JBc[:n] += np.matmul(JLw3, gains.KBPhi[s0])
+            Lc = gains.Lc[s0]
+            J0a = -np.matmul(JFS, Gw @ Lc).reshape(nz, p * q)
+            JLwL = np.matmul(JLw3, Lc).reshape(n, p * q)
+            JBa = JBa.reshape(nz, p * n)
+            JER = np.matmul(JE3, Rz[pid]).reshape(n + nu, p * m) if many else None
+            fast[key] = (np.concatenate([JBa, JBc.reshape(n + m, p * n)]), JBa,
+                         np.concatenate([J0a, -JLwL]), J0a, JER, JFS, np.zeros((nz, nz)))
+        return fast[key]
+
+    AzY = np.zeros((nz, P * n))            # Σ z_k ⊗ Y_{k+1}
+    AzFS = np.zeros((nz, p * n))           # Σ z_k ⊗ F_kS_{k+1} (chunks not frozen)
+    AxER = np.zeros((n + nu, p * m)) if many else None   # Σ [x̂ u]_k ⊗ E_kR̃_k
+    Gb = np.zeros((groups, p, p))          # Σ β_kC_k⁻¹β_kᵀ
+    Yf = np.empty((N + 1, p, n)) if tangents else None
+    Ynext = np.zeros((P, n))
+    for k0, k1 in reversed(chunks):
+        c = k1 - k0
+        ts = gains.tslot[k0:k1]
+        ps = psl[k0:k1]
+        B = np.empty((c, P, n))
+        badd = np.empty((c, P, q))
+        B2, b2 = B.reshape(c, P * n), badd.reshape(c, P * q)
+        if k1 < N and np.all(ts == ts[0]) and np.all(ps == ps[0]):
+            JBf, JBa, J0f, J0a, JER, _, Gzz = frozen_maps(ts[0], ps[0])
+            np.matmul(ZLR[k0:k1], JBf, out=B2[:, :p * n])
+            np.matmul(ZL1[k0:k1], J0f, out=b2[:, :p * q])
+            if groups == 2:
+                np.matmul(Z[k0:k1], JBa, out=B2[:, p * n:])
+                np.matmul(Z[k0:k1], J0a, out=b2[:, p * q:])
+            Gzz += Z[k0:k1].T @ Z[k0:k1]
+            if many:
+                AxER += XU[k0:k1].T @ (XU[k0:k1] @ JER)
+        else:
+            Fr, Er, Lx, Lw = data(k0, k1)
+            FS = _rmul(Fr, gains.S, ts)
+            common = -_rmul(FS, gains.Tt, ts) - _rmul(Er, RH, ps)
+            B[:, :p] = common + _rmul(Lw, gains.KBPhi, ts) - Lx
+            FSG = (FS.reshape(c * p, n) @ Gw).reshape(c, p, q)
+            badd[:, :p] = _rmul(-FSG - Lw, gains.Lc, ts)
+            if groups == 2:
+                B[:, p:] = common
+                badd[:, p:] = _rmul(-FSG, gains.Lc, ts)
+            AzFS += Z[k0:k1].T @ FS.reshape(c, p * n)
+            if many:
+                AxER += XU[k0:k1].T @ _rmul(Er, Rz, ps).reshape(c, p * m)
+        Y = np.empty((c + 1, P, n))
+        Y[c] = Ynext
+        wb = np.empty((P, c, q))
+        _chain_backward(gains.TG, ts, B, badd, Y, wb)
+        for g in range(groups):
+            a = wb[g * p:(g + 1) * p].reshape(p, c * q)
+            Gb[g] += a @ a.T
+        AzY += Z[k0:k1].T @ Y[1:].reshape(c, P * n)
+        if tangents:
+            Yf[k0 + 1:k1 + 1] = Y[1:, :p]
+        Ynext = Y[0].copy()
+    Y0 = Ynext
+    if tangents:
+        Yf[0] = Y0[:p]
+
+    # Π_0 from the accumulated sums, then the value at the optimal initial state
+    FSF = np.tensordot(JF3, AzFS.reshape(nz, p, n), axes=([0, 2], [0, 2]))
+    for *_, JFS, Gzz in fast.values():
+        FSF += np.tensordot(JF3, np.tensordot(Gzz, JFS, axes=([1], [0])),
+                            axes=([0, 2], [0, 2]))
+    if many:
+        ERE = np.tensordot(JE3, AxER.reshape(n + nu, p, m), axes=([0, 2], [0, 2]))
+    else:
+        ERE = np.zeros((p, p))
+        for pid in patterns:
+            if pid == Rz.shape[0] - 1:
+                continue
+            rows = XU[psl == pid]
+            K = np.tensordot(rows.T @ rows, JE3, axes=([1], [0])) @ Rz[pid]
+            ERE += np.tensordot(JE3, K, axes=([0, 2], [0, 2]))
+    YF = np.tensordot(AzY.reshape(nz, P, n), JF3, axes=([0, 2], [0, 2]))   # (P, p)
+    if x0_known:
+        A0f = None
+    else:
+        A0 = gains.S0 + (P0inv if P0inv is not None else 0.0)
+        try:
+            A0f = cho_factor(0.5 * (A0 + A0.T))
+        except np.linalg.LinAlgError:
+            raise np.linalg.LinAlgError("initial state not determined by the data "
+                                        "(diffuse prior and S_{0|0} singular)") from None
+    out = []
+    for g in range(groups):
+        cols = slice(g * p, (g + 1) * p)
+        Pi = FSF + ERE - YF[cols] - YF[cols].T - Gb[g]
+        if A0f is not None:
+            Pi -= Y0[cols] @ cho_solve(A0f, Y0[cols].T)
+        out.append(0.5 * (Pi + Pi.T))
+    Hs = out[0]
+    GN = out[1] if groups == 2 else None
+    dx = dw = None
+    if tangents:
+        X0 = np.zeros((p, n)) if A0f is None else cho_solve(A0f, Y0[:p].T).T
+        dx, dw = _forward(gains, Gw, data, chunks, Yf, X0, N, p, n, q)
+    return Hs, GN, dx, dw
+
+
+def _forward(gains, Gw, data, chunks, Yf, Xc, N, p, n, q):
+    """∂x̂/∂θ and ∂ŵ/∂θ from the tangent problems' Y (the smoother's forward pass):
+    Ω_k = K_w Y_{k+1} − K_B F_k − C⁻¹ℓw_k, δw_k = Ω_k − K_BΦ X_k, X_{k+1} = ΦX_k + Γwδw_k + F_k."""
+    dx = np.empty((N, p, n))
+    dw = np.empty((max(N - 1, 0), p, q))
+    GwT = np.ascontiguousarray(Gw.T)
+    T, KBPhit, KBt, Kwt = gains.forward_maps()
+    for k0, k1 in chunks:
+        c = k1 - k0
+        Fr, _, _, Lw = data(k0, k1)
+        ct = min(k1, N - 1) - k0               # transitions k0 … k0+ct−1 in this chunk
+        ts = gains.tslot[k0:k0 + ct]
+        Om = (_rmul(Yf[k0 + 1:k0 + ct + 1], Kwt, ts) - _rmul(Fr[:ct], KBt, ts)
+              - _rmul(Lw[:ct], gains.Ci, ts))
+        g = (Om.reshape(ct * p, q) @ GwT).reshape(ct, p, n) + Fr[:ct]
+        X = np.empty((c + 1, p, n))
+        X[0] = Xc
+        _chain_forward(T, ts, g, X[:ct + 1])
+        Xc = X[c]
+        dx[k0:k1] = X[:c]
+        dw[k0:k0 + ct] = Om - _rmul(X[:ct], KBPhit, ts)
+    return (np.ascontiguousarray(dx.transpose(1, 0, 2)),
+            np.ascontiguousarray(dw.transpose(1, 0, 2)))
+
+
+# -- second derivatives of the model matrices -------------------------------------------
+
+def _eval2(node, values):
+    """Value, gradient {a: ∂} and Hessian {(a, b): ∂²} of an expression tree (exact)."""
+    kind = node[0]
+    if kind == "num":
+        return node[1], {}, {}
+    if kind == "name":
+        return float(values[node[1]]), {node[1]: 1.0}, {}
+    if kind == "neg":
+        v, g, h = _eval2(node[1], values)
+        return -v, {k: -d for k, d in g.items()}, {k: -d for k, d in h.items()}
+    a, ga, ha = _eval2(node[1], values)
+    b, gb, hb = _eval2(node[2], values)
+    if kind in "+-":
+        s = 1.0 if kind == "+" else -1.0
+        return a + s * b, _lin(ga, 1.0, gb, s), _lin(ha, 1.0, hb, s)
+    if kind == "*":
+        h = _lin(ha, b, hb, a)
+        _outer_add(h, ga, gb, 1.0)
+        return a * b, _lin(ga, b, gb, a), h
+    if b == 0.0:
+        raise ZeroDivisionError("division by zero in a matrix entry")
+    g = _lin(ga, 1.0 / b, gb, -a / b ** 2)
+    h = _lin(ha, 1.0 / b, hb, -a / b ** 2)
+    _outer_add(h, ga, gb, -1.0 / b ** 2)
+    _outer_add(h, gb, gb, a / b ** 3)     # 2a/b³ gb gbᵀ, split over the two orders
+    return a / b, g, h
+
+
+def _lin(x, wx, y, wy):
+    out = {k: wx * d for k, d in x.items()}
+    for k, d in y.items():
+        out[k] = out.get(k, 0.0) + wy * d
+    return out
+
+
+def _outer_add(h, g1, g2, w):
+    """h += w (g1 g2ᵀ + g2 g1ᵀ)."""
+    for a, da in g1.items():
+        for b, db in g2.items():
+            h[(a, b)] = h.get((a, b), 0.0) + w * da * db
+            h[(b, a)] = h.get((b, a), 0.0) + w * da * db
+
+
+def _expression_second(model, theta, weights):
+    """Σ over the non-affine entries of the expression matrices of weight · ∂²X_rc/∂θ∂θ,
+    with ``weights`` the gradient of the cost by expression matrix (name → array)."""
+    p = model.p
+    index = {name: i for i, name in enumerate(model.names)}
+    values = dict(zip(model.names, (float(t) for t in theta)))
+    out = np.zeros((p, p))
+    for key, mat in model.matrices.items():
+        Wk = weights.get(key)
+        if Wk is None:
+            continue
+        for r, c, ex in mat.entries:
+            if affine_form(ex) is not None or Wk[r, c] == 0.0:
+                continue
+            _, _, h = _eval2(ex.tree, values)
+            for (a, b), d in h.items():
+                out[index[a], index[b]] += Wk[r, c] * d
+    return out
+
+
+def second_term(model, theta):
+    """The callable G ↦ Σ_X ⟨G_X, ∂²X/∂θ_i∂θ_j⟩ (p × p) for :func:`hessian` at θ, exact.
+
+    Discrete time: the Hessians of the non-affine expression entries. Continuous time,
+    E = expm(Mc) (the zero-order hold): ⟨G_E, ∂²E⟩ = ⟨G_E, L²(Mc; ∂_iMc, ∂_jMc)⟩ +
+    ⟨L(Mcᵀ, G_E), ∂²Mc⟩, with the first term ⟨∂_j L(Mcᵀ, G_E), ∂_iMc⟩: the derivative of
+    the Fréchet adjoint is the upper right block of one ``expm_frechet`` of
+    [[Mcᵀ, G_E], [0, Mcᵀ]] in the direction diag(∂_jMcᵀ, ∂_jMcᵀ), once per parameter.
+    """
+    theta = np.asarray(theta, dtype=float).copy()
+
+    def term(G):
+        if model.time != "continuous":
+            return _expression_second(model, theta, G)
+        ev = model.evaluate(theta)
+        n, nu, p = model.n, len(model.inputs), model.p
+        Mc = ev.Mc
+        s = Mc.shape[0]
+        GE = np.zeros((s, s))
+        GE[:n, :n], GE[:n, n:n + nu], GE[:n, n + nu:] = G["Phi"], G["Gamma_u"], G["Gamma_w"]
+        Bm = np.zeros((2 * s, 2 * s))
+        Bm[:s, :s] = Bm[s:, s:] = Mc.T
+        Bm[:s, s:] = GE
+        dM = np.zeros((p, s, s))
+        dM[:, :n, :n] = ev.jacobian("A", p)
+        dM[:, :n, n:n + nu] = ev.jacobian("B", p)
+        dM[:, :n, n + nu:] = ev.jacobian("B_w", p)
+        dM *= model.dt
+        out = np.zeros((p, p))
+        Db = np.zeros((2 * s, 2 * s))
+        for j in range(p):
+            if not np.any(dM[j]):
+                continue
+            Db[:s, :s] = Db[s:, s:] = dM[j].T
+            Gam = expm_frechet(Bm, Db, compute_expm=False)[:s, s:]
+            out[:, j] = np.tensordot(dM, Gam, axes=([1, 2], [0, 1]))
+        Lc = expm_frechet(Mc.T, GE, compute_expm=False) * model.dt
+        weights = {"A": Lc[:n, :n], "B": Lc[:n, n:n + nu], "B_w": Lc[:n, n + nu:],
+                   "H": G["H"], "D": G["D"]}
+        return out + _expression_second(model, theta, weights)
+
+    return term
+
+
+# -- several maneuvers ------------------------------------------------------------------
+
+def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=False,
+                    prior=None, gauss_newton=True):
+    """J_T = prior + Σ_j α_j J*_j with its gradient, exact Hessian and Gauss–Newton matrix.
+
+    As :func:`idbench.methods.smoothing_id.cost_and_gradient`: ``prior`` None takes the
+    model's prior (½Σ w_i(θ_i − θ̄_i)², weights 1/σ², 0 without one: what
+    ``Problem.prior_term`` adds), False leaves it out, a pair (mean, weight) gives it. The
+    α-weighted gradient matrices are summed first, so the second-derivative term of the
+    model matrices is evaluated once for all maneuvers. ``gauss_newton`` as
+    :func:`hessian`. Returns a :class:`Curvature`.
+    """
+    theta = np.asarray(theta, dtype=float)
+    system, jac = model.system(theta, jacobians=True)
+    p = model.p
+    J, grad = 0.0, np.zeros(p)
+    Hs = np.zeros((p, p))
+    GN = np.zeros((p, p)) if gauss_newton else None
+    Gtot, x0s = None, []
+    for man, alpha in zip(dataset.maneuvers, dataset.weights):
+        cv = hessian(system, jac, man, x0bar, P0inv, x0_known=x0_known, steady=steady,
+                     gauss_newton=gauss_newton)
+        x0s += cv.initial_states
+        J += alpha * cv.cost
+        grad = grad + alpha * cv.grad
+        Hs = Hs + alpha * cv.hessian
+        if gauss_newton:
+            GN = GN + alpha * cv.gauss_newton
+        Gtot = ({k: alpha * v for k, v in cv.G.items()} if Gtot is None else
+                {k: Gtot[k] + alpha * v for k, v in cv.G.items()})
+    S2 = second_term(model, theta)(Gtot)
+    Hs = Hs + 0.5 * (S2 + S2.T)
+    if prior is None:
+        prior = model.prior()
+    if prior is not False:
+        mean, weight = (np.asarray(a, dtype=float) for a in prior)
+        d = theta - mean
+        J += 0.5 * float(np.sum(weight * d * d))
+        grad = grad + weight * d
+        Hs = Hs + np.diag(weight)
+        if gauss_newton:
+            GN = GN + np.diag(weight)
+    return Curvature(float(J), grad, Hs, GN, Gtot, initial_states=tuple(x0s))
+
+
+def problem_hessian(problem, theta, steady=False, gauss_newton=True):
+    """:func:`dataset_hessian` on an :class:`idbench.problem.Problem` (its x̄_0, P_0⁻¹,
+    known x_0 and prior): the curvature of the cost of smoothing identification. Counts
+    one ``smoother`` and one ``tangent`` pass per maneuver in ``problem.passes``."""
+    cv = dataset_hessian(problem.model, theta, problem.dataset, problem.x0bar,
+                         problem.P0inv, problem.x0_known, steady,
+                         prior=(problem.prior_mean, problem.prior_weight),
+                         gauss_newton=gauss_newton)
+    problem.passes["smoother"] += len(problem.dataset.maneuvers)
+    problem.passes["tangent"] += len(problem.dataset.maneuvers)
+    return cv
