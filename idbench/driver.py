@@ -195,6 +195,10 @@ class Objective:
         return self.trial(point.x + alpha * d)
 
 
+J_STAR_NO_NOISE = ("J* has no minimum in the noise covariances (J* → 0 as Q → ∞); use "
+                   "smoothing-ml or filter-error-ml, which maximize the likelihood")
+
+
 def refuse_noise_parameters(problem, method, why):
     """InputError naming the first parameter that enters Q or R, for a method whose cost
     cannot estimate noise covariances."""

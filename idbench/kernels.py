@@ -1055,3 +1055,289 @@ def multipliers_gradient(Phi, H, Wmap, srow, Sck, Y, X, u, chunk, LAM, R, Wh, G)
             for j in range(G.shape[1]):
                 G[i, j] += Gt[i, j]
         k1 = k0
+
+
+# -- RTS covariances (em, docs/methods.md §12) --------------------------------------------
+
+@njit(cache=True)
+def matmul_into(A, B, out):
+    """out = A B (explicit loops)."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            s = 0.0
+            for l in range(A.shape[1]):
+                s += A[i, l] * B[l, j]
+            out[i, j] = s
+
+
+@njit(cache=True)
+def rts_covariances(Phi, Gw, H, Q, R, mask, P0):
+    """Forward Riccati (Joseph form, per-channel masks) and the RTS covariance recursion
+    (Rauch, Tung & Striebel 1965; de Jong & MacKinnon 1988), J_k = P_{k|k}ΦᵀP_{k+1|k}⁻¹:
+
+        P_k = P_{k|k} + J_k(P_{k+1} − P_{k+1|k})J_kᵀ,   P_{k+1,k} = P_{k+1}J_kᵀ,
+
+    with Pp[k] = P_{k|k−1}, Pf[k] = P_{k|k}; returns (ok, Ps, Plag), Ps[k] = P_k (N, n, n),
+    Plag[k] = P_{k+1,k} (N−1, n, n). A singular P_{k+1|k} (known x_0, low-rank ΓwQΓwᵀ) gets a
+    jitter of 1e-12·tr/n (J_k then tends to the pseudo-inverse solution). ok is False if a
+    covariance is not positive definite."""
+    N, m = mask.shape
+    n, q = Phi.shape[0], Gw.shape[1]
+    Pp, Pf, Ps = np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, n))
+    Plag = np.empty((max(N - 1, 0), n, n))
+    GQG = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            for a in range(q):
+                for b in range(q):
+                    GQG[i, j] += Gw[i, a] * Q[a, b] * Gw[j, b]
+    P, idx = P0.copy(), np.zeros(m, dtype=np.int64)
+    S, Kt, KR = np.zeros((m, m)), np.zeros((m, n)), np.zeros((n, m))
+    IKH, T, L, Jt = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+    for k in range(N):
+        Pp[k] = P
+        ms = 0
+        for i in range(m):
+            if mask[k, i]:
+                idx[ms] = i
+                ms += 1
+        if ms > 0:
+            matmul_into(H[idx[:ms]], P, Kt[:ms])    # Kᵀ ← H_s P, S = H_s P H_sᵀ + R_ss
+            for a in range(ms):
+                for b in range(ms):
+                    s = R[idx[a], idx[b]]
+                    for j in range(n):
+                        s += Kt[a, j] * H[idx[b], j]
+                    S[a, b] = s
+            if not cholesky_inplace(S, ms):
+                return False, Ps, Plag
+            cholesky_solve_inplace(S, ms, Kt[:ms])  # Kᵀ = S⁻¹ H_s P
+            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, P)
+        Pf[k] = P
+        if k < N - 1:
+            covariance_predict(Phi, P, GQG, T, P)
+    Ps[N - 1] = Pf[N - 1]
+    for k in range(N - 2, -1, -1):                  # backward: Jt = J_kᵀ = P_{k+1|k}⁻¹ Φ P_{k|k}
+        scale, jitter = max(np.trace(Pp[k + 1]) / n, 1e-300), 0.0
+        while True:
+            L[:] = Pp[k + 1]
+            for i in range(n):
+                L[i, i] += jitter
+            if cholesky_inplace(L, n):
+                break
+            jitter = 1e-12 * scale if jitter == 0.0 else 10.0 * jitter
+            if jitter > 1e6 * scale:
+                return False, Ps, Plag
+        matmul_into(Phi, Pf[k], Jt)
+        cholesky_solve_inplace(L, n, Jt)
+        matmul_into(Jt.T, Ps[k + 1] - Pp[k + 1], T)  # T = J_k (P_{k+1} − P_{k+1|k})
+        for i in range(n):
+            for j in range(i, n):
+                s = Pf[k, i, j]
+                for l in range(n):
+                    s += T[i, l] * Jt[l, j]
+                Ps[k, i, j] = Ps[k, j, i] = s
+        matmul_into(Ps[k + 1], Jt, Plag[k])
+    return True, Ps, Plag
+
+
+# -- simulation with given process noise (docs/methods.md §10 output error, §4 augmented) ---
+
+# which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero for a parameter: the bits of simulate_sensitivity's act
+D_PHI, D_GAMMA_U, D_H, D_D = 1, 2, 4, 8
+
+
+@njit(cache=True)
+def affine_into(A, B, G, u, w, k, x, out):
+    """out ← A x + B u_k + G w_k, summed in that order (out may not be x): the state advance
+    x_{k+1} = Φx_k + Γu u_k + Γw w_k, or the output Hx_k + Du_k with G of no columns."""
+    for i in range(out.size):
+        s = 0.0
+        for j in range(x.size):
+            s += A[i, j] * x[j]
+        for c in range(u.shape[1]):
+            s += B[i, c] * u[k, c]
+        for a in range(G.shape[1]):
+            s += G[i, a] * w[k, a]
+        out[i] = s
+
+
+@njit(cache=True)
+def _tangent_into(A, dA, dB, with_a, with_b, X, x, u, k, out):
+    """out ← A X (+ ∂A x if with_a) (+ ∂B u_k if with_b): one sensitivity recursion row set
+    (∂x_{k+1} = Φ∂x_k + ∂Φx_k + ∂Γu u_k, or ∂ŷ_k = H∂x_k + ∂Hx_k + ∂Du_k)."""
+    for i in range(out.size):
+        s = 0.0
+        for j in range(X.size):
+            s += A[i, j] * X[j]
+        if with_a:
+            for j in range(x.size):
+                s += dA[i, j] * x[j]
+        if with_b:
+            for c in range(u.shape[1]):
+                s += dB[i, c] * u[k, c]
+        out[i] = s
+
+
+@njit(cache=True)
+def _weigh(Rt, p, e, Re, cost):
+    """Re = R̃_p e; returns cost + ½eᵀR̃_p e (added term by term)."""
+    for i in range(e.size):
+        s = 0.0
+        for j in range(e.size):
+            s += Rt[p, i, j] * e[j]
+        Re[i] = s
+        cost += 0.5 * e[i] * s
+    return cost
+
+
+@njit(cache=True)
+def propagate_cost(Phi, Gu, Gw, H, D, Qinv, Rt, pat, u, z, x0, w, xs):
+    """x_{k+1} = Φx_k + Γu u_k + Γw w_k from x_0 with the given w (N−1, q) into xs (N, n);
+    returns ½Σ w_kᵀQ⁻¹w_k + ½Σ_{k∈M} ν_kᵀR̃_p ν_k, ν_k = z_k − Hx_k − Du_k (pat[k] < 0: not
+    measured). With q = 0 it is output error's simulation cost (docs/methods.md §10)."""
+    N, m = z.shape
+    q = Gw.shape[1]
+    e, Re = np.zeros(m), np.zeros(m)
+    xs[0] = x0
+    cost = 0.0
+    for k in range(N):
+        if pat[k] >= 0:
+            for i in range(m):
+                s = z[k, i]
+                for j in range(xs.shape[1]):
+                    s -= H[i, j] * xs[k, j]
+                for c in range(u.shape[1]):
+                    s -= D[i, c] * u[k, c]
+                e[i] = s
+            cost = _weigh(Rt, pat[k], e, Re, cost)
+        if k == N - 1:
+            break
+        for a in range(q):
+            s = 0.0
+            for b in range(q):
+                s += Qinv[a, b] * w[k, b]
+            cost += 0.5 * w[k, a] * s
+        affine_into(Phi, Gu, Gw, u, w, k, xs[k], xs[k + 1])
+    return cost
+
+
+@njit(cache=True)
+def simulate_sensitivity(Phi, Gu, H, D, dPhi, dGu, dH, dD, act, Rt, pat, u, z, x0, dx0,
+                         grad, info, ys):
+    """The simulation x_{k+1} = Φx_k + Γu u_k and the p output sensitivities ∂ŷ_k in one
+    sweep (docs/methods.md §10).
+
+    ``act[i]`` flags which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero for parameter i (D_PHI, D_GAMMA_U,
+    D_H, D_D); ``dx0`` (p, n) the initial sensitivities. Accumulates grad = −Σ∂ŷᵀR̃ν and
+    info = Σ∂ŷᵀR̃∂ŷ (both (p,), (p, p), zeroed here); ``ys`` (N, m) receives ŷ.
+    Returns ½ΣνᵀR̃ν.
+    """
+    N, m = z.shape
+    n, P = Phi.shape[0], dx0.shape[0]
+    x, xn, X, Xn = x0.copy(), np.zeros(n), dx0.copy(), np.zeros((P, n))  # X: ∂x_k (P, n)
+    Y, RY = np.zeros((P, m)), np.zeros((P, m))                           # ∂ŷ_k, R̃ ∂ŷ_k
+    e, Re = np.zeros(m), np.zeros(m)
+    none, w = np.zeros((max(n, m), 0)), np.zeros((N, 0))     # Γw and w of no columns
+    grad[:] = 0.0
+    info[:, :] = 0.0
+    cost = 0.0
+    for k in range(N):
+        p = pat[k]
+        affine_into(H, D, none, u, w, k, x, ys[k])
+        if p >= 0:
+            for i in range(m):
+                e[i] = z[k, i] - ys[k, i]
+            cost = _weigh(Rt, p, e, Re, cost)
+            for a in range(P):
+                _tangent_into(H, dH[a], dD[a], act[a] & D_H, act[a] & D_D, X[a], x, u, k, Y[a])
+            for a in range(P):
+                g = 0.0
+                for i in range(m):
+                    g += Y[a, i] * Re[i]
+                    s = 0.0
+                    for j in range(m):
+                        s += Rt[p, i, j] * Y[a, j]
+                    RY[a, i] = s
+                grad[a] -= g
+            for a in range(P):
+                for b in range(a + 1):
+                    s = 0.0
+                    for i in range(m):
+                        s += Y[a, i] * RY[b, i]
+                    info[a, b] += s
+        if k == N - 1:
+            break
+        for a in range(P):
+            _tangent_into(Phi, dPhi[a], dGu[a], act[a] & D_PHI, act[a] & D_GAMMA_U, X[a], x, u, k,
+                          Xn[a])
+        X[:, :] = Xn
+        affine_into(Phi, Gu, none, u, w, k, x, xn)
+        x[:] = xn
+    for a in range(P):
+        for b in range(a):
+            info[b, a] = info[a, b]
+    return cost
+
+
+# -- the augmented smoother's linearization (docs/methods.md §4, the paper's eq. 35) ---------
+
+@njit(cache=True)
+def augmented_linearization(Gu, D, dPhi, dGu, dGw, dH, dD, theta, x, u, w, z, mask, Rt, pat,
+                            Phis, ua, Hs, zt, L, W):
+    """The θ columns of the augmented Jacobians along a trajectory (x, w) at θ, and what the
+    (n+p)-dimensional smoother needs of them (Phis, Hs: Φ and H blocks already in place; ua
+    zero):
+
+        Phis[k][:n, n:] = F_θ(k) = ∂Φ/∂θ x_k + ∂Γu/∂θ u_k + ∂Γw/∂θ w_k,   ua_k = Γu u_k − F_θ(k)θ,
+        Hs[k][:, n:] = H_θ(k) = ∂H/∂θ x_k + ∂D/∂θ u_k,   z̃_k = z_k − D u_k + H_θ(k)θ (0 if missing),
+        L_k = Hs[k]ᵀR̃_{pat[k]},   W_k = L_k Hs[k]   (L, W of an unmeasured sample: 0)."""
+    N, n = x.shape
+    p, m, nu, q = theta.size, z.shape[1], u.shape[1], w.shape[1]
+    for k in range(N):
+        for i in range(m):
+            t = 0.0
+            for a in range(p):
+                s1, s2 = 0.0, 0.0
+                for j in range(n):
+                    s1 += dH[a, i, j] * x[k, j]
+                for c in range(nu):
+                    s2 += dD[a, i, c] * u[k, c]
+                Hs[k, i, n + a] = s1 + s2
+                t += Hs[k, i, n + a] * theta[a]
+            s = z[k, i]
+            for c in range(nu):
+                s -= D[i, c] * u[k, c]
+            zt[k, i] = s + t if mask[k, i] else 0.0
+        P = pat[k]
+        for a in range(n + p):
+            for i in range(m):
+                s = 0.0
+                if P >= 0:
+                    for j in range(m):
+                        s += Hs[k, j, a] * Rt[P, j, i]
+                L[k, a, i] = s
+        for a in range(n + p):
+            for b in range(n + p):
+                s = 0.0
+                for i in range(m):
+                    s += L[k, a, i] * Hs[k, i, b]
+                W[k, a, b] = s
+        if k == N - 1:
+            break
+        for i in range(n):
+            t = 0.0
+            for a in range(p):
+                s1, s2, s3 = 0.0, 0.0, 0.0
+                for j in range(n):
+                    s1 += dPhi[a, i, j] * x[k, j]
+                for c in range(nu):
+                    s2 += dGu[a, i, c] * u[k, c]
+                for c in range(q):
+                    s3 += dGw[a, i, c] * w[k, c]
+                Phis[k, i, n + a] = s1 + s2 + s3
+                t += Phis[k, i, n + a] * theta[a]
+            s = 0.0
+            for c in range(nu):
+                s += Gu[i, c] * u[k, c]
+            ua[k, i] = s - t

@@ -88,16 +88,48 @@ def assert_same_theta(aug, ref):
 
 
 # -- Jacobians (eq. 35) ---------------------------------------------------------------------
+# The augmented model sample by sample: the oracles of the vectorized linearization the fit
+# uses (idbench.kernels.augmented_linearization).
+
+def augmented_dynamics(model, y, u, w):
+    """y_{k+1} = [Φ(θ)x + Γu(θ)u + Γw(θ)w; θ] (eqs. 31–33)."""
+    x, theta = np.asarray(y[:model.n], float), np.asarray(y[model.n:], float)
+    s = model.system(theta)
+    return np.concatenate([s.Phi @ x + s.Gamma_u @ u + s.Gamma_w @ w, theta])
+
+
+def augmented_output(model, y, u):
+    """z = H(θ)x + D(θ)u (eq. 34, noise free)."""
+    s = model.system(np.asarray(y[model.n:], float))
+    return s.H @ np.asarray(y[:model.n], float) + s.D @ u
+
+
+def augmented_jacobians(model, y, u, w):
+    """(F, G, H_y) = (∂y_{k+1}/∂y, ∂y_{k+1}/∂w, ∂z/∂y) at (y, u, w) — eq. 35 in general:
+
+    F = [[Φ, ∂Φ/∂θ x + ∂Γu/∂θ u + ∂Γw/∂θ w], [0, I]],  G = [Γw; 0],
+    H_y = [H, ∂H/∂θ x + ∂D/∂θ u].
+    """
+    n, p = model.n, model.p
+    x, theta = np.asarray(y[:n], float), np.asarray(y[n:], float)
+    s, jac = model.system(theta, jacobians=True)
+    u, w = np.atleast_1d(np.asarray(u, float)), np.atleast_1d(np.asarray(w, float))
+    F = np.zeros((n + p, n + p))
+    F[:n, :n], F[n:, n:] = s.Phi, np.eye(p)
+    F[:n, n:] = (jac["Phi"] @ x + jac["Gamma_u"] @ u + jac["Gamma_w"] @ w).T
+    G = np.vstack([s.Gamma_w, np.zeros((p, s.Gamma_w.shape[1]))])
+    return F, G, np.hstack([s.H, (jac["H"] @ x + jac["D"] @ u).T])
+
 
 def fd_jacobians(model, y, u, w, h=1e-6):
-    F = np.column_stack([(AUG.augmented_dynamics(model, y + h * e, u, w)
-                          - AUG.augmented_dynamics(model, y - h * e, u, w)) / (2 * h)
+    F = np.column_stack([(augmented_dynamics(model, y + h * e, u, w)
+                          - augmented_dynamics(model, y - h * e, u, w)) / (2 * h)
                          for e in np.eye(y.size)])
-    G = np.column_stack([(AUG.augmented_dynamics(model, y, u, w + h * e)
-                          - AUG.augmented_dynamics(model, y, u, w - h * e)) / (2 * h)
+    G = np.column_stack([(augmented_dynamics(model, y, u, w + h * e)
+                          - augmented_dynamics(model, y, u, w - h * e)) / (2 * h)
                          for e in np.eye(w.size)])
-    Hy = np.column_stack([(AUG.augmented_output(model, y + h * e, u)
-                           - AUG.augmented_output(model, y - h * e, u)) / (2 * h)
+    Hy = np.column_stack([(augmented_output(model, y + h * e, u)
+                           - augmented_output(model, y - h * e, u)) / (2 * h)
                           for e in np.eye(y.size)])
     return F, G, Hy
 
@@ -112,7 +144,7 @@ def test_jacobians_match_finite_differences(which):
         model = model_from_dict(ct_doc())
         y = np.concatenate([rng.normal(size=2), model.theta_true + 0.1 * rng.normal(size=5)])
     u, w = rng.normal(size=1), rng.normal(size=1)
-    F, G, Hy = AUG.augmented_jacobians(model, y, u, w)
+    F, G, Hy = augmented_jacobians(model, y, u, w)
     Fd, Gd, Hd = fd_jacobians(model, y, u, w)
     np.testing.assert_allclose(F, Fd, atol=1e-8)
     np.testing.assert_allclose(G, Gd, atol=1e-8)
@@ -123,8 +155,8 @@ def test_scalar_jacobians_are_eq35_corrected():
     """Eq. 35 with the third row of Φ read [0 0 1] (MATH §6)."""
     model = scalar()[0]
     x, a, h = 0.7, 0.85, 0.45
-    F, G, Hy = AUG.augmented_jacobians(model, np.array([x, a, h]), np.array([1.0]),
-                                       np.array([0.2]))
+    F, G, Hy = augmented_jacobians(model, np.array([x, a, h]), np.array([1.0]),
+                                   np.array([0.2]))
     np.testing.assert_array_equal(F, [[a, x, 0], [0, 1, 0], [0, 0, 1]])
     np.testing.assert_array_equal(G, [[1], [0], [0]])
     np.testing.assert_array_equal(Hy, [[h, 0, x]])
@@ -140,9 +172,9 @@ def test_trajectory_linearization_matches_pointwise_jacobians():
     rng = np.random.default_rng(0)
     x, w = rng.normal(size=(12, 2)), rng.normal(size=(11, 1))
     system, jac = model.system(theta, jacobians=True)
-    lin = obj._linearize(system, jac, theta, obj.data[0], x, w)
+    lin = obj._linearize(system, jac, theta, 0, x, w)
     for k in (0, 5, 10):
-        F, G, Hy = AUG.augmented_jacobians(model, np.concatenate([x[k], theta]), man.u[k], w[k])
+        F, G, Hy = augmented_jacobians(model, np.concatenate([x[k], theta]), man.u[k], w[k])
         np.testing.assert_allclose(lin["Phis"][k], F, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(lin["Gw"], G, rtol=1e-12)
         np.testing.assert_allclose(lin["Hs"][k], Hy, rtol=1e-12, atol=1e-14)
@@ -211,7 +243,7 @@ def test_scalar_iterations_paper_rule(capsys):
     with capsys.disabled():
         print(f"\naugmented-smoother, scalar-doublet seed 1 correct-q: {aug.iterations} "
               f"iterations (paper: 4), θ = {aug.estimates}, CRB = {aug.crb}")
-    assert aug.converged and aug.message == "J unchanged in four significant digits"
+    assert aug.converged and aug.message.startswith("J unchanged in four significant digits")
     assert 1 <= aug.iterations <= 10
     assert len(aug.trace) == aug.iterations + 1
     assert aug.trace[0].iteration == 0

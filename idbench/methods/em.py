@@ -5,7 +5,7 @@ Discrete time, [Φ Γu](θ) = F_0 + Σθ_iF_i, [H D](θ) = G_0 + Σθ_iG_i, ξ_k
 Kalman filter (idbench.smoother.kalman), up to ½M ln 2π; its gradient comes from the E-step
 by Fisher's identity (Louis 1982), ∇J(θ') = Mθ' − b, with (M, b) the quadratic form of the
 expected complete-data NLL (:meth:`EMObjective.e_step`: smoothed means from
-idbench.smoother.smooth, covariances from the RTS pass of :func:`covariance_kernel`). EM
+idbench.smoother.smooth, covariances from the RTS pass idbench.kernels.rts_covariances). EM
 keeps its own loop: M-step θ_new = M⁻¹b (:func:`m_step`), stop by the rule of
 docs/methods.md §2 guarded by :func:`remaining_decrease` (EM converges linearly); CRB from
 the observed information, central differences of that gradient (2p E-steps); the result
@@ -20,15 +20,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
                             stop_message, build_result, refuse_noise_parameters)
 from idbench.errors import InputError
 from idbench.expr import affine_form
-from idbench.kernels import cholesky_inplace as _chol
-from idbench.kernels import cholesky_solve_inplace as _chol_solve
-from idbench.kernels import covariance_predict, joseph_update
+from idbench.kernels import rts_covariances
 from idbench.linalg import spd_solve
 from idbench.method import Method
 from idbench.optimize import converged_by, crb_from_information, hessian_by_differences, max_step
@@ -39,102 +36,31 @@ FAILURES = (ObjectiveError,) + NUMERICAL_FAILURES
 CRB_METHOD = "observed information: Hessian by central differences of the exact gradient"
 
 
-@njit(cache=True)
-def _mm(A, B, out):
-    """out = A B (explicit loops)."""
-    for i in range(A.shape[0]):
-        for j in range(B.shape[1]):
-            s = 0.0
-            for l in range(A.shape[1]):
-                s += A[i, l] * B[l, j]
-            out[i, j] = s
-
-
-@njit(cache=True)
-def covariance_kernel(Phi, Gw, H, Q, R, mask, P0, Pp, Pf, Ps, Plag):
-    """Forward Riccati (Joseph form, per-channel masks) and the RTS covariance recursion
-    (Rauch, Tung & Striebel 1965; de Jong & MacKinnon 1988), J_k = P_{k|k}ΦᵀP_{k+1|k}⁻¹:
-
-        P_k = P_{k|k} + J_k(P_{k+1} − P_{k+1|k})J_kᵀ,   P_{k+1,k} = P_{k+1}J_kᵀ,
-
-    into Pp[k] = P_{k|k−1}, Pf[k] = P_{k|k}, Ps[k] = P_k, Plag[k] = P_{k+1,k}. A singular
-    P_{k+1|k} (known x_0, low-rank ΓwQΓwᵀ) gets a jitter of 1e-12·tr/n (J_k then tends to the
-    pseudo-inverse solution). False if a covariance is not positive definite."""
-    N, m = mask.shape
-    n, q = Phi.shape[0], Gw.shape[1]
-    GQG = np.zeros((n, n))
-    for i in range(n):
-        for j in range(n):
-            for a in range(q):
-                for b in range(q):
-                    GQG[i, j] += Gw[i, a] * Q[a, b] * Gw[j, b]
-    P, idx = P0.copy(), np.zeros(m, dtype=np.int64)
-    S, Kt, KR = np.zeros((m, m)), np.zeros((m, n)), np.zeros((n, m))
-    IKH, T, L, Jt = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
-    for k in range(N):
-        Pp[k] = P
-        ms = 0
-        for i in range(m):
-            if mask[k, i]:
-                idx[ms] = i
-                ms += 1
-        if ms > 0:
-            _mm(H[idx[:ms]], P, Kt[:ms])            # Kᵀ ← H_s P, S = H_s P H_sᵀ + R_ss
-            for a in range(ms):
-                for b in range(ms):
-                    s = R[idx[a], idx[b]]
-                    for j in range(n):
-                        s += Kt[a, j] * H[idx[b], j]
-                    S[a, b] = s
-            if not _chol(S, ms):
-                return False
-            _chol_solve(S, ms, Kt[:ms])             # Kᵀ = S⁻¹ H_s P
-            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, P)
-        Pf[k] = P
-        if k < N - 1:
-            covariance_predict(Phi, P, GQG, T, P)
-    Ps[N - 1] = Pf[N - 1]
-    for k in range(N - 2, -1, -1):                  # backward: Jt = J_kᵀ = P_{k+1|k}⁻¹ Φ P_{k|k}
-        scale, jitter = max(np.trace(Pp[k + 1]) / n, 1e-300), 0.0
-        while True:
-            L[:] = Pp[k + 1]
-            for i in range(n):
-                L[i, i] += jitter
-            if _chol(L, n):
-                break
-            jitter = 1e-12 * scale if jitter == 0.0 else 10.0 * jitter
-            if jitter > 1e6 * scale:
-                return False
-        _mm(Phi, Pf[k], Jt)
-        _chol_solve(L, n, Jt)
-        _mm(Jt.T, Ps[k + 1] - Pp[k + 1], T)         # T = J_k (P_{k+1} − P_{k+1|k})
-        for i in range(n):
-            for j in range(i, n):
-                s = Pf[k, i, j]
-                for l in range(n):
-                    s += T[i, l] * Jt[l, j]
-                Ps[k, i, j] = Ps[k, j, i] = s
-        _mm(Ps[k + 1], Jt, Plag[k])
-    return True
-
-
 def smoothed_covariances(system, maneuver, P0):
-    """(Cov(x_k|Z) (N, n, n), Cov(x_{k+1}, x_k|Z) (N−1, n, n)) by :func:`covariance_kernel`."""
-    N, n = maneuver.N, system.Phi.shape[0]
-    Pp, Pf, Ps = np.empty((N, n, n)), np.empty((N, n, n)), np.empty((N, n, n))
-    Plag = np.empty((max(N - 1, 0), n, n))
-    if not covariance_kernel(system.Phi, system.Gamma_w, system.H, system.Q, system.R,
-                             maneuver.mask, np.asarray(P0, float), Pp, Pf, Ps, Plag):
+    """(Cov(x_k|Z) (N, n, n), Cov(x_{k+1}, x_k|Z) (N−1, n, n)) by the RTS pass
+    idbench.kernels.rts_covariances."""
+    ok, Ps, Plag = rts_covariances(system.Phi, system.Gamma_w, system.H, system.Q, system.R,
+                                   maneuver.mask, np.asarray(P0, float))
+    if not ok:
         raise np.linalg.LinAlgError("covariance not positive definite in the RTS pass")
     return Ps, Plag
 
 
+def _add_block(M, b, a, F, W, X, P, C, F0):
+    """M, b += α × one block of the expected complete-data NLL (:meth:`EMObjective.e_step`):
+    S = XᵀX + blockdiag(ΣP, 0) (rows of X: ξ̂_k), C = Σ E[target_k ξ_kᵀ]."""
+    n = P.shape[1]
+    S = X.T @ X
+    S[:n, :n] += P.sum(axis=0)
+    S = 0.5 * (S + S.T)
+    M += a * np.einsum("iab,jad,db->ij", F, np.einsum("ac,jcd->jad", W, F), S)
+    b += a * np.einsum("iab,ab->i", F, W @ (C - F0 @ S))
+
+
 class EMObjective(Objective):
     """J = −ln L (trial: one filter pass per maneuver); evaluate adds the E-step, whose (M, b)
-    give ∇J = Mθ − b and the M-step. The constructor refuses (InputError naming the field)
-    continuous time, a diffuse P_0, a parameter in Q, R or Γw or entering non-affinely, one
-    moving a state equation without process noise (the complete-data likelihood is
-    degenerate in it)."""
+    give ∇J = Mθ − b and the M-step. The constructor refuses, naming the field, the models
+    docs/methods.md §12 lists (its complete-data likelihood needs them)."""
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
@@ -208,33 +134,24 @@ class EMObjective(Objective):
                    + Θ⁻¹θ_0
 
         Passes counted as ``smoother`` and ``covariance`` + ``kind``."""
-        pr, n, F, G, W = self.problem, self.model.n, self.F, self.G, self.W
+        pr, n = self.problem, self.model.n
         s = self.model.system(theta)
         M, b = np.diag(pr.prior_weight).astype(float), pr.prior_weight * pr.prior_mean
-        WF = np.einsum("ac,jcd->jad", W, F)
         for man, a, Rts in zip(pr.dataset.maneuvers, pr.dataset.weights, self.Rts):
             sm = smooth(s, man, pr.x0bar, pr.P0inv, x0_known=pr.x0_known)
             pr.passes["smoother" + kind] += 1
             Ps, Plag = smoothed_covariances(s, man, self.P0)
             pr.passes["covariance" + kind] += 1
             xi = np.hstack([sm.x, man.u])                           # ξ̂_k
-            Sd = xi[:-1].T @ xi[:-1]                                # dynamics, k < N − 1
-            Sd[:n, :n] += Ps[:-1].sum(axis=0)
-            Sx = sm.x[1:].T @ xi[:-1]
-            Sx[:, :n] += Plag.sum(axis=0)
-            Sd = 0.5 * (Sd + Sd.T)
-            M += a * np.einsum("iab,jad,db->ij", F, WF, Sd)
-            b += a * np.einsum("iab,ab->i", F, W @ (Sx - self.F0 @ Sd))
+            C = sm.x[1:].T @ xi[:-1]                                # dynamics, k < N − 1
+            C[:, :n] += Plag.sum(axis=0)
+            _add_block(M, b, a, self.F, self.W, xi[:-1], Ps[:-1], C, self.F0)
             pat = man.patterns[0]
             for q_, Rt in enumerate(Rts):                           # measurements, per pattern
                 sel = pat == q_
                 if sel.any():
-                    X = xi[sel]
-                    Sm = X.T @ X
-                    Sm[:n, :n] += Ps[sel].sum(axis=0)
-                    Sm = 0.5 * (Sm + Sm.T)
-                    M += a * np.einsum("iab,jad,db->ij", G, np.einsum("ac,jcd->jad", Rt, G), Sm)
-                    b += a * np.einsum("iab,ab->i", G, Rt @ (man.z[sel].T @ X - self.G0 @ Sm))
+                    _add_block(M, b, a, self.G, Rt, xi[sel], Ps[sel], man.z[sel].T @ xi[sel],
+                               self.G0)
         M = 0.5 * (M + M.T)
         if not (np.all(np.isfinite(M)) and np.all(np.isfinite(b))):
             raise ObjectiveError("E-step not finite")
@@ -248,9 +165,7 @@ class EMObjective(Objective):
             except FAILURES:
                 return np.full(self.p, np.nan)
             return M @ th - b
-        hess = hessian_by_differences(gradient, theta)
-        crb, ok = (crb_from_information(hess) if np.all(np.isfinite(hess))
-                   else (np.full(self.p, math.inf), False))
+        crb, ok = crb_from_information(hessian_by_differences(gradient, theta))
         return crb, message + ("" if ok else "; observed information not positive definite: "
                                "CRB infinite")
 
@@ -279,9 +194,7 @@ def remaining_decrease(previous, last):
     """Aitken: last·ρ/(1−ρ) at the rate ρ = last/previous; ∞ unless ρ < 1, 0 once J is flat."""
     if last <= 0.0:
         return 0.0
-    if not (math.isfinite(previous) and previous > 0.0):
-        return math.inf
-    rho = last / previous
+    rho = last / previous if math.isfinite(previous) and previous > 0.0 else math.inf
     return last * rho / (1.0 - rho) if rho < 1.0 else math.inf
 
 
@@ -296,16 +209,15 @@ class ExpectationMaximization(Method):
 
     def fit(self, problem, options):
         """EM's own loop on the objective (module docstring); the result by build_result."""
-        obj, passes, tol, max_iter = self.objective(problem, options), problem.passes, \
-            options["tol"], options["max_iter"]
-        lo, hi = problem.bounds()
+        obj, passes, tol = self.objective(problem, options), problem.passes, options["tol"]
+        (lo, hi), max_iter = problem.bounds(), options["max_iter"]
         x, before = obj.start(), sum(passes.values())
         try:
             point = obj.evaluate(x)
         except FAILURES as exc:
             trace = [Iteration(0, math.inf, x.copy(), np.full(obj.p, np.nan))]
-            return build_result(self, obj, Run(None, x, False, 0, trace, "cannot evaluate at "
-                                               f"the start values: {exc}",
+            message = f"cannot evaluate at the start values: {exc}"
+            return build_result(self, obj, Run(None, x, False, 0, trace, message,
                                                sum(passes.values()) - before))
         gradient_passes = sum(passes.values()) - before
         trace = [Iteration(0, point.cost, point.x.copy(), point.gradient)]

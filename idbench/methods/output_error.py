@@ -1,6 +1,7 @@
-"""Output error: Gauss–Newton on the deterministic simulation (no process noise).
+"""Output error: Gauss–Newton on the deterministic simulation (no process noise):
+docs/methods.md §10.
 
-The model output is the simulation of MATH §1 with Γw w_k dropped (Q → 0):
+The model output is the simulation of docs/methods.md §1 with Γw w_k dropped (Q → 0):
 
     x_{k+1} = Φ x_k + Γu u_k,   x_0 = x̄_0  (or x_0 estimated),   ŷ_k = H x_k + D u_k,
 
@@ -18,175 +19,46 @@ with the exact ∂Φ, ∂Γu, ∂H, ∂D of ``model.system(θ, jacobians=True)``
     ∂ŷ_k     = H ∂x_k + ∂H x_k + ∂D u_k.
 
 The objective (:class:`OutputErrorObjective`) gives ∇J = −Σ ∂ŷᵀR̃ν and the Gauss–Newton
-curvature M = Σ ∂ŷᵀR̃∂ŷ (+ Θ⁻¹, + P_0⁻¹ on the x_0 block; MATH §3, eq. 14 with R̄ → R); the
-shared ``gauss-newton`` driver (idbench.driver) steps Δ = −M⁻¹∇J inside the bounds, halves
-the step while J does not fall, stops by idbench.optimize.converged_by (the paper's four
-digits when ``tol`` is None, the predicted decrease −(∇JᵀΔ + ½ΔᵀMΔ) = ½∇JᵀM⁻¹∇J as guard)
-and reports CRB = sqrt(diag(M⁻¹)) at the final θ.
+curvature M = Σ ∂ŷᵀR̃∂ŷ (+ Θ⁻¹, + P_0⁻¹ on the x_0 block; docs/methods.md §3, eq. 14 with
+R̄ → R); the shared ``gauss-newton`` driver (idbench.driver) steps Δ = −M⁻¹∇J inside the bounds,
+halves the step while J does not fall, stops by idbench.optimize.converged_by (the paper's
+four digits when ``tol`` is None, the predicted decrease −(∇JᵀΔ + ½ΔᵀMΔ) = ½∇JᵀM⁻¹∇J as
+guard) and reports CRB = sqrt(diag(M⁻¹)) at the final θ.
 
 ``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (its
 sensitivities run on that maneuver only); a proper P_0 adds ½(x_0−x̄_0)ᵀP_0⁻¹(x_0−x̄_0)
 (as filter-error-ml does); ``initial_states`` reports them. Otherwise x_0 = x̄_0.
 
-Parameters that enter only Γw (B_w) have no effect on the simulated output: InputError.
+Parameters that enter only Γw (B_w) have no effect on the simulated output, and parameters
+in Q or R cannot be estimated without process noise: InputError.
 
 Pass counting: ``simulation`` += 1 per maneuver per simulation (the cost-only trial points
 of the step halving, and once more inside every gradient sweep), ``sensitivity`` += (number
 of parameters of that maneuver) per gradient. One gradient costs (p + 1) passes per
 maneuver (p counting the n x_0 entries of that maneuver when they are estimated); the
-recursions for all parameters run in one numba kernel sweep. The driver's
-``gradient_passes`` is what an iteration costs at least: one gradient and one trial
-simulation, (p + 2) per maneuver. ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when
-estimated, their passes still made) or [θ; x_0 per maneuver], and returns the gradient of
-the same length.
+recursions for all parameters run in one numba kernel sweep
+(idbench.kernels.simulate_sensitivity; a cost-only simulation is
+idbench.kernels.propagate_cost without process noise). ``evaluate(θ)`` takes the model's θ
+(x_0 at x̄_0 when estimated, their passes still made) or [θ; x_0 per maneuver], and returns
+the gradient of the same length.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from numba import njit
 
-from idbench.driver import Objective, ObjectiveError, Point
+from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.errors import InputError
+from idbench.kernels import D_D, D_GAMMA_U, D_H, D_PHI, propagate_cost, simulate_sensitivity
 from idbench.method import Method, Option
 from idbench.smoother import pattern_matrices
 
 
-# -- kernels (explicit loops, DESIGN "Speed") ------------------------------------------
-
-@njit(cache=True)
-def _advance(Phi, Gu, u, k, x, xn):
-    """x ← Φx + Γu u_k (xn: scratch)."""
-    for i in range(x.size):
-        s = 0.0
-        for j in range(x.size):
-            s += Phi[i, j] * x[j]
-        for c in range(u.shape[1]):
-            s += Gu[i, c] * u[k, c]
-        xn[i] = s
-    x[:] = xn
-
-
-@njit(cache=True)
-def _weigh(Rt, p, e, Re, cost):
-    """Re = R̃_p e; returns cost + ½eᵀR̃_p e (added term by term)."""
-    for i in range(e.size):
-        s = 0.0
-        for j in range(e.size):
-            s += Rt[p, i, j] * e[j]
-        Re[i] = s
-        cost += 0.5 * e[i] * s
-    return cost
-
-
-@njit(cache=True)
-def simulate_cost(Phi, Gu, H, D, Rt, pat, u, z, x0):
-    """½ Σ_{k∈M} ν_kᵀR̃_p ν_k of the simulation x_{k+1} = Φx_k + Γu u_k from x_0."""
-    N, m = z.shape
-    x, xn, e, Re = x0.copy(), np.zeros(x0.size), np.zeros(m), np.zeros(m)
-    cost = 0.0
-    for k in range(N):
-        if pat[k] >= 0:
-            for i in range(m):
-                s = z[k, i]
-                for j in range(x.size):
-                    s -= H[i, j] * x[j]
-                for c in range(u.shape[1]):
-                    s -= D[i, c] * u[k, c]
-                e[i] = s
-            cost = _weigh(Rt, pat[k], e, Re, cost)
-        if k < N - 1:
-            _advance(Phi, Gu, u, k, x, xn)
-    return cost
-
-
-@njit(cache=True)
-def simulate_sensitivity(Phi, Gu, H, D, dPhi, dGu, dH, dD, act, Rt, pat, u, z, x0, dx0,
-                         grad, info, ys):
-    """Simulation and the p sensitivity recursions in one sweep (module docstring).
-
-    ``act[i]`` flags which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero for parameter i (bits 1, 2, 4,
-    8); ``dx0`` (p, n) the initial sensitivities. Accumulates grad = −Σ∂ŷᵀR̃ν and
-    info = Σ∂ŷᵀR̃∂ŷ (both (p,), (p, p), zeroed here); ``ys`` (N, m) receives ŷ.
-    Returns ½ΣνᵀR̃ν.
-    """
-    N, m = z.shape
-    n, nu, P = Phi.shape[0], u.shape[1], dx0.shape[0]
-    x, xn, X, Xn = x0.copy(), np.zeros(n), dx0.copy(), np.zeros((P, n))  # X: ∂x_k (P, n)
-    Y, RY = np.zeros((P, m)), np.zeros((P, m))                           # ∂ŷ_k, R̃ ∂ŷ_k
-    e, Re = np.zeros(m), np.zeros(m)
-    grad[:] = 0.0
-    info[:, :] = 0.0
-    cost = 0.0
-    for k in range(N):
-        p = pat[k]
-        for i in range(m):
-            s = 0.0
-            for j in range(n):
-                s += H[i, j] * x[j]
-            for c in range(nu):
-                s += D[i, c] * u[k, c]
-            ys[k, i] = s
-        if p >= 0:
-            for i in range(m):
-                e[i] = z[k, i] - ys[k, i]
-            cost = _weigh(Rt, p, e, Re, cost)
-            for a in range(P):
-                for i in range(m):
-                    s = 0.0
-                    for j in range(n):
-                        s += H[i, j] * X[a, j]
-                    if act[a] & 4:
-                        for j in range(n):
-                            s += dH[a, i, j] * x[j]
-                    if act[a] & 8:
-                        for c in range(nu):
-                            s += dD[a, i, c] * u[k, c]
-                    Y[a, i] = s
-            for a in range(P):
-                g = 0.0
-                for i in range(m):
-                    g += Y[a, i] * Re[i]
-                    s = 0.0
-                    for j in range(m):
-                        s += Rt[p, i, j] * Y[a, j]
-                    RY[a, i] = s
-                grad[a] -= g
-            for a in range(P):
-                for b in range(a + 1):
-                    s = 0.0
-                    for i in range(m):
-                        s += Y[a, i] * RY[b, i]
-                    info[a, b] += s
-        if k == N - 1:
-            break
-        for a in range(P):
-            for i in range(n):
-                s = 0.0
-                for j in range(n):
-                    s += Phi[i, j] * X[a, j]
-                if act[a] & 1:
-                    for j in range(n):
-                        s += dPhi[a, i, j] * x[j]
-                if act[a] & 2:
-                    for c in range(nu):
-                        s += dGu[a, i, c] * u[k, c]
-                Xn[a, i] = s
-        X[:, :] = Xn
-        _advance(Phi, Gu, u, k, x, xn)
-    for a in range(P):
-        for b in range(a):
-            info[b, a] = info[a, b]
-    return cost
-
-
-# -- the objective ---------------------------------------------------------------------
-
 def _activity(jac, p):
-    """Bits 1, 2, 4, 8 per parameter: which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero."""
+    """Per parameter, which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero (the bits idbench.kernels.D_*)."""
     act = np.zeros(p, dtype=np.int64)
-    for bit, key in ((1, "Phi"), (2, "Gamma_u"), (4, "H"), (8, "D")):
+    for bit, key in ((D_PHI, "Phi"), (D_GAMMA_U, "Gamma_u"), (D_H, "H"), (D_D, "D")):
         act |= np.where(np.any(jac[key].reshape(p, -1) != 0, axis=1), bit, 0)
     return act
 
@@ -199,10 +71,15 @@ class OutputErrorObjective(Objective):
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
+        refuse_noise_parameters(problem, "output-error", "output error has no process noise "
+                                "and holds R at the model's value")
         model = problem.model
         self.n, self.est = model.n, bool(options["estimate_initial_state"])
         self.mans, self.alphas = problem.dataset.maneuvers, problem.dataset.weights
         self.pats, self.Rts = [], []
+        self.no_w = (np.zeros((self.n, 0)), np.zeros((0, 0)),    # Γw, Q⁻¹, w: q = 0
+                     [np.zeros((max(man.N - 1, 0), 0)) for man in self.mans])
+        self.xs = [np.empty((man.N, self.n)) for man in self.mans]   # simulated states
         for man in self.mans:
             pat, masks = man.patterns
             _, _, Rt = pattern_matrices(np.zeros((man.z.shape[1], self.n)), model.R, masks)
@@ -251,8 +128,9 @@ class OutputErrorObjective(Objective):
         s = pr.model.system(phi[:self.p])
         J = pr.prior_term(phi[:self.p])[0] + self.x0_term(phi)[0]
         for j, (man, a) in enumerate(zip(self.mans, self.alphas)):
-            J += a * simulate_cost(s.Phi, s.Gamma_u, s.H, s.D, self.Rts[j], self.pats[j],
-                                   man.u, man.z, self.x0(phi, j))
+            J += a * propagate_cost(s.Phi, s.Gamma_u, self.no_w[0], s.H, s.D, self.no_w[1],
+                                    self.Rts[j], self.pats[j], man.u, man.z, self.x0(phi, j),
+                                    self.no_w[2][j], self.xs[j])
             pr.passes["simulation"] += 1
         if not math.isfinite(J):
             raise ObjectiveError("cost not finite")

@@ -17,7 +17,8 @@ Passes: ``smoother`` += 1 per maneuver per evaluation; a Newton evaluation adds 
 """
 import numpy as np
 
-from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
+from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
+                            refuse_noise_parameters)
 from idbench.method import Method, Option
 from idbench.smoother import gradient_matrices, smooth
 from idbench.tangent import problem_hessian
@@ -50,10 +51,6 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     return J, grad
 
 
-NO_MINIMUM_IN_NOISE = ("J* has no minimum in the noise covariances (J* → 0 as Q → ∞); use "
-                      "smoothing-ml or filter-error-ml, which maximize the likelihood")
-
-
 class SmoothingObjective(Objective):
     """J_T(θ) and its envelope-theorem gradient; x̂_0 of every maneuver kept with the point;
     with Newton steps also the exact Hessian (tangent pass) as the curvature."""
@@ -64,7 +61,7 @@ class SmoothingObjective(Objective):
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
-        refuse_noise_parameters(problem, "smoothing-id", NO_MINIMUM_IN_NOISE)
+        refuse_noise_parameters(problem, "smoothing-id", J_STAR_NO_NOISE)
         self.steady = options["steady_state"]
         newton = options.get("optimizer", "bfgs") == "newton"
         self.driver = "gauss-newton" if newton else "quasi-newton"
