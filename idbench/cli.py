@@ -1,51 +1,159 @@
-"""Command line (CONTRACT §3): list, identify, simulate, bench, report."""
+"""Command line (docs/cli.md): list, identify, validate, simulate, bench, report."""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from .errors import InputError
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (CONTRACT §3)
+    """One line on error, exit 2 (CONTRACT §3); an epilog computed only when help is shown
+    (``lazy_epilog``: the method list imports the methods); a raw description wrapped."""
+    lazy_epilog = None
+
+    def __init__(self, *args, **kwargs):
+        if kwargs.get("formatter_class") is argparse.RawDescriptionHelpFormatter and \
+                kwargs.get("description"):
+            kwargs["description"] = _wrap(kwargs["description"], "", 88)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
         sys.stderr.write(f"idbench: error: option: {message}\n")
         raise SystemExit(2)
 
+    def format_help(self):
+        if self.lazy_epilog is not None:
+            self.epilog = self.lazy_epilog()
+        return super().format_help()
+
+
+def _version():
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("idbench")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _wrap(text, indent, width=100):
+    import textwrap
+    return textwrap.fill(text, width=width, initial_indent=indent,
+                         subsequent_indent=indent + "  " if indent else "")
+
+
+def _option_line(key, opt):
+    kind = " | ".join(map(str, opt.choices)) if opt.choices else opt.kind.__name__
+    default = "unset" if opt.default is None else str(opt.default).lower() \
+        if isinstance(opt.default, bool) else str(opt.default) or '""'
+    return _wrap(f"{key} = {kind} (default {default}): {opt.doc}", "    ")
+
+
+def methods_text(options=True):
+    """The methods found (idbench.method.registry) with their one-line summaries and, with
+    ``options``, each method's options: values, default, meaning."""
+    from .method import COMMON_OPTIONS, registry
+    reg = sorted(registry().items())
+    lines = ["methods (--method NAME, default smoothing-id; or a plug-in file PATH.py):"]
+    for name, entry in reg:
+        summary = entry.cls.summary if entry.cls else f"unavailable: {entry.reason}"
+        lines.append(_wrap(f"{name}: {summary}", "  "))
+    if not options:
+        return "\n".join(lines)
+    lines += ["", "options (--option KEY=VALUE, repeatable); every method takes:"]
+    lines += [_option_line(k, o) for k, o in COMMON_OPTIONS.items()]
+    for name, entry in reg:
+        if entry.cls is None:
+            continue
+        own = {k: o for k, o in entry.cls().all_options().items() if k not in COMMON_OPTIONS}
+        lines.append(f"  {name}:" + ("" if own else " no other options"))
+        lines += [_option_line(k, o) for k, o in own.items()]
+    return "\n".join(lines)
+
+
+def _scenarios_text():
+    from .simulate import list_scenarios
+    return "shipped scenarios: " + ", ".join(list_scenarios())
+
+
+def _bench_text():
+    return (_scenarios_text() + "\nspeed studies: perf, scaling, consistency\n\n"
+            + methods_text(options=False))
+
 
 def build_parser():
+    raw = argparse.RawDescriptionHelpFormatter
     ap = _Parser(prog="idbench", description="identify linear state-space models; benchmark "
                  "smoothing identification against filter-error ML and augmented smoothing")
+    ap.add_argument("--version", action="version", version=f"idbench {_version()}")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sub.add_parser("list", help="methods and scenarios found, one per line")
+    sub.add_parser("list", help="methods and scenarios found, one per line",
+                   description="Print 'method NAME<TAB>SUMMARY' (or 'unavailable: REASON') "
+                   "for every method found, then 'scenario NAME' for every shipped scenario.")
 
-    p = sub.add_parser("identify", help="identify a model from CSV data")
-    p.add_argument("model")
-    p.add_argument("data", nargs="+")
-    p.add_argument("--method", default="smoothing-id")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--weight", action="append", type=float, default=[], metavar="W")
-    p.add_argument("--output")
+    p = sub.add_parser("identify", help="identify a model from CSV data", formatter_class=raw,
+                       description="Identify the model's parameters from one or more data "
+                       "files (one maneuver each); print one JSON object (docs/cli.md).")
+    p.lazy_epilog = methods_text
+    p.add_argument("model", help="the model file (TOML; a scenario file works too)")
+    p.add_argument("data", nargs="+", help="one CSV file per maneuver")
+    p.add_argument("--method", default="smoothing-id",
+                   help="a method below, or a plug-in file PATH.py (default smoothing-id)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a method option (repeatable; each key once), below")
+    p.add_argument("--weight", action="append", type=float, default=[], metavar="W",
+                   help="maneuver weight, once per data file in order (default 1 each)")
+    p.add_argument("--output", metavar="FILE.json",
+                   help="write the JSON there instead of stdout")
+    p.add_argument("--save-model", metavar="FITTED.toml",
+                   help="also write the model file with the estimates as the parameters' "
+                        "initial values and a [fit] table (method, CRBs)")
 
-    p = sub.add_parser("simulate", help="simulate a scenario: model.toml + one CSV per maneuver")
-    p.add_argument("scenario")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--variant")
-    p.add_argument("--output", required=True)
+    p = sub.add_parser("validate", help="validate a fitted model on data: fit %%, whiteness, "
+                       "figures", formatter_class=raw,
+                       description="For each data file: the simulation from the least-squares "
+                       "x0 and the one-step Kalman prediction at the fit's estimates, fit % "
+                       "per output, the innovations' autocorrelation (99 % band ±2.576/√N), "
+                       "the Ljung–Box test and the cross-correlation with the inputs. JSON on "
+                       "stdout, or with --output DIR: validation.json, validation.csv, "
+                       "STEM_signals.csv, STEM_correlation.csv and STEM.png per file.")
+    p.add_argument("model", help="the model file (as given to identify, or FITTED.toml)")
+    p.add_argument("fit", help="the JSON identify --output wrote (parameters → estimate)")
+    p.add_argument("data", nargs="+", help="one CSV file per maneuver")
+    p.add_argument("--lags", type=int, default=20,
+                   help="autocorrelation lags and Ljung–Box degrees of freedom (default 20; "
+                        "at most N − 2)")
+    p.add_argument("--output", metavar="DIR", help="write the files there (created if missing)")
 
-    p = sub.add_parser("bench", help="run benchmark scenarios into a results folder")
+    p = sub.add_parser("simulate", help="simulate a scenario: model.toml + one CSV per maneuver",
+                       formatter_class=raw,
+                       description="Simulate a scenario or model file with a [simulation] "
+                       "table; write DIR/model.toml and one DIR/MANEUVER.csv per maneuver.")
+    p.lazy_epilog = _scenarios_text
+    p.add_argument("scenario", help="a shipped scenario's name or a file's path (its "
+                   "[simulation] table is required)")
+    p.add_argument("--seed", type=int, help="noise seed ≥ 0 (default: simulation.seed)")
+    p.add_argument("--variant", help="write this variant's model file")
+    p.add_argument("--output", required=True, metavar="DIR", help="created if missing")
+
+    p = sub.add_parser("bench", help="run benchmark scenarios into a results folder",
+                       formatter_class=raw, description="Run every (variant, method, seed) "
+                       "cell of the scenarios on identical data; write the result files and "
+                       "REPORT.md into --output.")
+    p.lazy_epilog = _bench_text
     p.add_argument("scenarios", nargs="*", metavar="SCENARIO",
                    help="a shipped scenario's name or a scenario file's path, or a speed "
                         "study: perf, scaling (default: the shipped scenarios with "
                         "[bench] default = true)")
-    p.add_argument("--methods")
+    p.add_argument("--methods", metavar="A,B", help="comma-separated method names (default: "
+                   "the scenario's bench.methods)")
     p.add_argument("--seeds", type=int, default=None,
                    help="noise realizations per scenario (default: the scenario's bench.seeds, 1)")
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--output", default="results")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--output", default="results", metavar="DIR",
+                   help="result folder (default results)")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
     p.add_argument("--dask", metavar="ADDRESS",
                    help="fit the Monte Carlo cells on a dask.distributed scheduler at ADDRESS "
@@ -53,9 +161,26 @@ def build_parser():
     p.add_argument("--resume", action="store_true",
                    help="reuse what an interrupted run of the same command finished")
 
-    p = sub.add_parser("report", help="figures and REPORT.md from a results folder")
-    p.add_argument("dir")
+    p = sub.add_parser("report", help="figures and REPORT.md from a results folder",
+                       description="Rebuild REPORT.md and the figures from the CSV files of "
+                       "a results folder (runs no method).")
+    p.add_argument("dir", help="a folder bench wrote")
     return ap
+
+
+def _check_target(path, option, inputs=()):
+    """An output path must not be a directory nor one of the command's inputs."""
+    if not path:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise InputError("option", option, f"{path} is a directory")
+    for item in inputs:
+        try:
+            if Path(item).exists() and target.exists() and target.samefile(item):
+                raise InputError("option", option, f"{path} is an input of this command")
+        except OSError:
+            continue
 
 
 def cmd_list(args):
@@ -70,33 +195,50 @@ def cmd_list(args):
 
 
 def cmd_identify(args):
-    import numpy as np
-
-    from .data import Dataset, load_csv
-    from .method import get_method
+    from .api import load_data, run_method
+    from .data import atomic_write
     from .model import load_model
-    from .problem import Problem
-    if args.output and Path(args.output).is_dir():
-        raise InputError("option", "--output", f"{args.output} is a directory")
+    inputs = [args.model, *args.data]
+    _check_target(args.output, "--output", inputs)
+    _check_target(args.save_model, "--save-model", inputs)
+    if args.output and args.save_model and Path(args.output) == Path(args.save_model):
+        raise InputError("option", "--save-model", "the same file as --output")
     model = load_model(args.model)
-    dataset = Dataset.of([load_csv(path, model) for path in args.data], args.weight or None)
-    method = get_method(args.method)
-    options = method.parse_options(args.option)
-    problem = Problem(model, dataset)
-    start = time.process_time()
-    result = method.fit(problem, options)
-    cpu = time.process_time() - start
-    if not np.isfinite(result.cost) and result.iterations == 0:
-        raise InputError(args.model, "parameters", "the cost is not finite at the start values "
-                         "(unstable or unobservable model?)")
-    out = result.to_json()
-    out["cpu_seconds"] = cpu
-    text = json.dumps(out, indent=1)
+    dataset = load_data(model, args.data, args.weight or None)
+    result = run_method(model, dataset, args.method, args.option)
+    text = json.dumps(result.to_json(), indent=1)
+    if args.save_model:
+        result.save_model(args.save_model)
     if args.output:
-        from .data import atomic_write
         atomic_write(args.output, text + "\n")
+        print(f"wrote {args.output}" + (f" and {args.save_model}" if args.save_model else ""))
     else:
         print(text)
+        if args.save_model:
+            print(f"wrote {args.save_model}", file=sys.stderr)
+    return 0
+
+
+def cmd_validate(args):
+    from .api import load_data
+    from .model import load_model
+    from .validate import read_fit, validation, write_validation
+    out = Path(args.output) if args.output else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise InputError("option", "--output", f"{out} exists and is not a directory")
+    if args.lags < 1:
+        raise InputError("option", "--lags", "must be ≥ 1")
+    model = load_model(args.model)
+    theta = read_fit(args.fit, model)
+    dataset = load_data(model, args.data)
+    doc, series = validation(model, theta, dataset, args.lags, files=args.data,
+                             source=args.fit)
+    doc = {"model": args.model, "fit": args.fit, **doc}
+    if out is None:
+        print(json.dumps(doc, indent=1))
+        return 0
+    write_validation(out, model, doc, series)
+    print(f"wrote {out}: validation.json, validation.csv and {len(series)} figure(s)")
     return 0
 
 
@@ -106,16 +248,17 @@ def cmd_simulate(args):
     if args.seed is not None and args.seed < 0:
         raise InputError("option", "--seed", "must be ≥ 0")
     scenario = find_scenario(args.scenario)
+    if "simulation" not in scenario.doc:
+        raise InputError(args.scenario, "simulation", "missing: nothing to simulate (add a "
+                         "[simulation] table: seed, samples, [[simulation.maneuvers]])")
     if args.variant and args.variant not in scenario.variants:
         raise InputError("option", "--variant", f"unknown variant {args.variant!r} "
                          f"(known: {', '.join(scenario.variants)})")
-    dataset = scenario.simulate(args.seed)
+    dataset = scenario.simulate(args.seed, raw=True)
     model = scenario.model(args.variant)
     out = Path(args.output)
-    texts = {"model.toml": toml_dumps(model_document(scenario, args.variant))}
-    for man in dataset.maneuvers:
-        texts[f"{man.name}.csv"] = None
-    atomic_write(out / "model.toml", texts["model.toml"])
+    text = toml_dumps(model_document(scenario, args.variant))
+    atomic_write(out / "model.toml", text)
     for man in dataset.maneuvers:
         write_csv(out / f"{man.name}.csv", model, man)
     print(f"wrote {out / 'model.toml'} and {len(dataset.maneuvers)} CSV file(s)")
@@ -130,11 +273,12 @@ def cmd_bench(args):
 def cmd_report(args):
     from .report import write_report
     write_report(Path(args.dir))
+    print(f"wrote {Path(args.dir) / 'REPORT.md'}")
     return 0
 
 
-COMMANDS = {"list": cmd_list, "identify": cmd_identify, "simulate": cmd_simulate,
-            "bench": cmd_bench, "report": cmd_report}
+COMMANDS = {"list": cmd_list, "identify": cmd_identify, "validate": cmd_validate,
+            "simulate": cmd_simulate, "bench": cmd_bench, "report": cmd_report}
 
 
 def main(argv=None):

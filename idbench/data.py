@@ -5,7 +5,7 @@ import csv
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -24,6 +24,9 @@ class Maneuver:
     z: np.ndarray
     mask: np.ndarray
     name: str = "maneuver"
+    # what loading removed ([data] detrend): {signal: {"offset": value at t0, "slope": per s}}
+    removed: dict = field(default_factory=dict, compare=False)
+    t0: float = field(default=0.0, compare=False)   # time of sample 0 (the CSV's time column)
 
     @property
     def N(self):
@@ -86,8 +89,7 @@ def _cell(path, row, col, text, allow_missing):
     return value
 
 
-def load_csv(path, model):
-    """Read one maneuver for ``model`` (columns named as its inputs and outputs)."""
+def _read_rows(path):
     path = Path(path)
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
@@ -104,7 +106,31 @@ def load_csv(path, model):
     body = rows[1:]
     if not body:
         raise InputError(path, "", "no data rows after the header")
-    for name in list(model.inputs) + list(model.outputs):
+    return header, body
+
+
+def measured_inputs(model):
+    """The inputs the data files hold: the model's inputs without the constant ones the
+    loader adds (``[data] offsets``)."""
+    synthetic = getattr(model, "data", {}).get("synthetic", ())
+    return tuple(n for n in model.inputs if n not in synthetic)
+
+
+def _check_time(path, t, dt):
+    if len(t) > 1:
+        steps = np.diff(t)
+        if np.any(np.abs(steps - dt) > 1e-6 * dt):
+            k = int(np.argmax(np.abs(steps - dt)))
+            raise InputError(path, "time", f"step {steps[k]:g} s at row {k + 3} differs "
+                             f"from dt = {dt:g} s")
+
+
+def read_csv(path, model):
+    """One maneuver as recorded (its u holds the :func:`measured_inputs`), before the model
+    file's delays and detrending (:func:`prepare`)."""
+    path = Path(path)
+    header, body = _read_rows(path)
+    for name in list(measured_inputs(model)) + list(model.outputs):
         if name not in header:
             raise InputError(path, name, "column missing")
     if len(set(header)) != len(header):
@@ -118,27 +144,143 @@ def load_csv(path, model):
         return np.array([_cell(path, i, name, r[col[name]], allow_missing)
                          for i, r in enumerate(body, start=2)])
 
-    u = np.column_stack([column(n, False) for n in model.inputs]) if model.inputs else \
+    inputs = measured_inputs(model)
+    u = np.column_stack([column(n, False) for n in inputs]) if inputs else \
         np.zeros((len(body), 0))
     z = np.column_stack([column(n, True) for n in model.outputs])
+    t0 = 0.0
     if "time" in col:
         t = column("time", False)
-        if len(t) > 1:
-            steps = np.diff(t)
-            if np.any(np.abs(steps - model.dt) > 1e-6 * model.dt):
-                k = int(np.argmax(np.abs(steps - model.dt)))
-                raise InputError(path, "time", f"step {steps[k]:g} s at row {k + 3} differs "
-                                 f"from dt = {model.dt:g} s")
-    return make_maneuver(u, z, name=path.stem)
+        _check_time(path, t, model.dt)
+        t0 = float(t[0])
+    man = make_maneuver(u, z, name=path.stem)
+    return Maneuver(man.u, man.z, man.mask, man.name, t0=t0)
+
+
+def load_csv(path, model):
+    """Read one maneuver for ``model`` (columns named as its inputs and outputs), with the
+    model file's input delays and detrending applied (:func:`prepare`)."""
+    return prepare(model, read_csv(path, model), source=path)
+
+
+def read_frame(frame, model, name="maneuver"):
+    """One maneuver from a pandas DataFrame (columns as a CSV file's; ``name`` names it in
+    error messages and results), as recorded — the checks of :func:`read_csv`."""
+    columns = [str(c).strip() for c in frame.columns]
+    if len(set(columns)) != len(columns):
+        raise InputError(name, "header", "column names repeat")
+    if len(frame) == 0:
+        raise InputError(name, "", "no data rows")
+    data = dict(zip(columns, (frame[c] for c in frame.columns)))
+
+    def column(col, allow_missing):
+        if col not in data:
+            raise InputError(name, col, "column missing")
+        try:
+            v = np.asarray(data[col].to_numpy(), dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(name, col, "not a number (a non-numeric cell)") from None
+        bad = np.isinf(v) if allow_missing else ~np.isfinite(v)
+        if bad.any():
+            k = int(np.argmax(bad))
+            what = "not finite" if allow_missing else "empty, NaN or infinite (inputs must " \
+                                                       "be finite)"
+            raise InputError(name, col, f"row {k}: {what}: {v[k]!r}")
+        return v
+
+    inputs = measured_inputs(model)
+    u = np.column_stack([column(n, False) for n in inputs]) if inputs else \
+        np.zeros((len(frame), 0))
+    z = np.column_stack([column(n, True) for n in model.outputs])
+    t0 = 0.0
+    if "time" in data:
+        t = column("time", False)
+        _check_time(name, t, model.dt)
+        t0 = float(t[0])
+    man = make_maneuver(u, z, name=name)
+    return Maneuver(man.u, man.z, man.mask, man.name, t0=t0)
+
+
+def model_inputs(model, u, source="<data>"):
+    """The inputs as the model sees them, from the recorded ones (columns
+    :func:`measured_inputs`): input i delayed by its ``delay`` d_i (u_{k−d}; the first d
+    samples repeat the first recorded value), the constant inputs appended (ones)."""
+    u = np.asarray(u, dtype=float)
+    N = u.shape[0]
+    delay = getattr(model, "delay", {})
+    cols = {}
+    for j, name in enumerate(measured_inputs(model)):
+        c = u[:, j]
+        d = delay.get(name, 0)
+        if d:
+            if d >= N:
+                raise InputError(source, f"delay.{name}", f"{d} samples: not shorter than "
+                                 f"the record ({N} samples)")
+            c = np.concatenate([np.full(d, c[0]), c[:N - d]])
+        cols[name] = c
+    if not model.inputs:
+        return np.zeros((N, 0))
+    return np.ascontiguousarray(np.column_stack([cols[n] if n in cols else np.ones(N)
+                                                 for n in model.inputs]))
+
+
+def _trend(values, present, t, how):
+    """(offset at t = 0, slope per second) fitted to the present values."""
+    v, tt = values[present], t[present]
+    if not v.size:
+        return 0.0, 0.0
+    if how == "linear" and v.size > 1 and np.ptp(tt) > 0:
+        slope, offset = np.polyfit(tt, v, 1)
+        return float(offset), float(slope)
+    return float(np.mean(v)), 0.0
+
+
+def detrend(model, u, z, mask, dt):
+    """``[data] detrend`` on one record (u as the model sees it, z with its mask): each
+    input and output not in ``keep`` (and not a constant input) minus its mean ("mean") or
+    its least-squares line in time ("linear"; t from the first sample), over the present
+    samples. Returns (u, z, removed {signal: {"offset", "slope"}})."""
+    spec = getattr(model, "data", {})
+    how = spec.get("detrend", "none")
+    if how == "none":
+        return u, z, {}
+    keep = set(spec.get("keep", ())) | set(spec.get("synthetic", ()))
+    t = np.arange(z.shape[0]) * dt
+    u, z = u.copy(), z.copy()
+    removed = {}
+    for j, name in enumerate(model.inputs):
+        if name not in keep:
+            off, slope = _trend(u[:, j], np.ones(u.shape[0], bool), t, how)
+            u[:, j] -= off + slope * t
+            removed[name] = {"offset": off, "slope": slope}
+    for i, name in enumerate(model.outputs):
+        if name not in keep:
+            off, slope = _trend(z[:, i], mask[:, i], t, how)
+            z[:, i] = np.where(mask[:, i], z[:, i] - (off + slope * t), 0.0)
+            removed[name] = {"offset": off, "slope": slope}
+    return u, z, removed
+
+
+def prepare(model, maneuver, source="<data>"):
+    """A recorded maneuver (u over the :func:`measured_inputs`) as every method sees it:
+    inputs delayed and completed (:func:`model_inputs`), then detrended (:func:`detrend`)."""
+    u = model_inputs(model, maneuver.u, source)
+    u, z, removed = detrend(model, u, maneuver.z, maneuver.mask, model.dt)
+    return Maneuver(np.ascontiguousarray(u), np.ascontiguousarray(z), maneuver.mask,
+                    maneuver.name, removed=removed, t0=maneuver.t0)
 
 
 def write_csv(path, model, maneuver, dt=None):
     """Write a maneuver as CONTRACT §2 (time column, inputs, outputs; missing cells empty)."""
     dt = model.dt if dt is None else dt
-    header = ["time"] + list(model.inputs) + list(model.outputs)
+    inputs = measured_inputs(model)
+    u = maneuver.u
+    if u.shape[1] != len(inputs):   # a maneuver as the model sees it: drop constant inputs
+        u = u[:, [model.inputs.index(n) for n in inputs]]
+    header = ["time"] + list(inputs) + list(model.outputs)
     lines = [",".join(header)]
     for k in range(maneuver.N):
-        cells = [f"{k * dt:.6g}"] + [repr(float(v)) for v in maneuver.u[k]]
+        cells = [f"{maneuver.t0 + k * dt:.6g}"] + [repr(float(v)) for v in u[k]]
         cells += [repr(float(v)) if ok else "" for v, ok in zip(maneuver.z[k], maneuver.mask[k])]
         lines.append(",".join(cells))
     atomic_write(path, "\n".join(lines) + "\n")

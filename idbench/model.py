@@ -26,8 +26,11 @@ CONTINUOUS = ("A", "B", "B_w", "H", "D")
 NOISE = ("Q", "R")        # noise covariances: numbers or expressions in θ (noise parameters)
 TOP_KEYS = {"name", "description", "time", "dt", "states", "inputs", "outputs", "noises",
             "matrices", "noise", "initial_state", "parameters", "simulation", "variants",
-            "bench"}
+            "bench", "delay", "data", "fit"}
 PARAM_KEYS = {"initial", "prior_mean", "prior_std", "lower", "upper", "true"}
+DATA_KEYS = {"detrend", "keep", "offsets"}
+DETRENDS = ("none", "mean", "linear")
+OFFSET_INPUT = "_offset"  # the constant input (1 at every sample) that carries [data] offsets
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,12 @@ class Model:
     # at the start values)
     noise: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)  # scenario keys: simulation, variants, bench
+    # what data loading does (docs/model-files.md §12): per-input delays in samples (the
+    # model sees u_{k-d}); [data]: detrend ("none" | "mean" | "linear"), keep (signals not
+    # detrended), offsets (output → expression), synthetic (constant inputs the loader adds)
+    delay: dict = field(default_factory=dict)
+    data: dict = field(default_factory=dict)
+    document: dict = field(default_factory=dict, repr=False, compare=False)  # the parsed file
     # derived data (the parsed structure, the latest evaluation): never passed to __init__,
     # so dataclasses.replace(model, ...) starts from an empty cache and cannot go stale
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -446,6 +455,86 @@ def _parameter(src, name, spec):
     return par
 
 
+def _delays(src, doc, inputs):
+    """``delay = { INPUT = SAMPLES }``: integers ≥ 0 for declared inputs."""
+    spec = doc.get("delay", {})
+    if not isinstance(spec, dict):
+        raise InputError(src, "delay", "must be a table { INPUT = SAMPLES, … }")
+    out = {}
+    for name, d in spec.items():
+        if name not in inputs:
+            raise InputError(src, f"delay.{name}", "not an input of the model")
+        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+            raise InputError(src, f"delay.{name}", f"must be an integer ≥ 0 (samples), got {d!r}")
+        out[name] = int(d)
+    return out
+
+
+def _data_table(src, doc, inputs, outputs):
+    """``[data]``: detrend, keep, offsets (checked; offsets parsed later with the matrices)."""
+    spec = doc.get("data", {})
+    if not isinstance(spec, dict):
+        raise InputError(src, "data", "must be a table")
+    unknown = set(spec) - DATA_KEYS
+    if unknown:
+        raise InputError(src, f"data.{sorted(unknown)[0]}", "unknown key (known: "
+                         f"{', '.join(sorted(DATA_KEYS))})")
+    detrend = spec.get("detrend", "none")
+    if detrend not in DETRENDS:
+        raise InputError(src, "data.detrend", f"must be one of {', '.join(DETRENDS)}, "
+                         f"got {detrend!r}")
+    keep = spec.get("keep", [])
+    if not isinstance(keep, list) or not all(isinstance(k, str) for k in keep):
+        raise InputError(src, "data.keep", "must be a list of input or output names")
+    for k in keep:
+        if k not in inputs and k not in outputs:
+            raise InputError(src, "data.keep", f"{k!r} is not an input or output")
+    offsets = spec.get("offsets", {})
+    if not isinstance(offsets, dict):
+        raise InputError(src, "data.offsets", "must be a table { OUTPUT = \"PARAMETER\", … }")
+    for out, v in offsets.items():
+        if out not in outputs:
+            raise InputError(src, f"data.offsets.{out}", "not an output of the model")
+        if isinstance(v, bool) or not isinstance(v, (str, int, float)):
+            raise InputError(src, f"data.offsets.{out}", "must be an expression in the "
+                             f"parameters (a string) or a number, got {v!r}")
+    if offsets and OFFSET_INPUT in set(inputs) | set(outputs):
+        raise InputError(src, "data.offsets", f"{OFFSET_INPUT!r} is reserved for the "
+                         "offsets' constant input")
+    return {"detrend": detrend, "keep": tuple(keep), "offsets": dict(offsets),
+            "synthetic": (OFFSET_INPUT,) if offsets else ()}
+
+
+def _with_offsets(src, matrices, offsets, outputs, time, declared):
+    """The matrices with one more input column, the constant input ``_offset``: zero in
+    Γu (B), the offset expressions in D — z_k = H x_k + D u_k + c + v_k."""
+    bkey = "Gamma_u" if time == "discrete" else "B"
+    out = dict(matrices)
+    B = matrices[bkey]
+    out[bkey] = _Matrix(np.hstack([B.constant, np.zeros((B.constant.shape[0], 1))]),
+                        B.entries)
+    D = matrices["D"]
+    col = D.constant.shape[1]
+    const = np.hstack([D.constant, np.zeros((D.constant.shape[0], 1))])
+    entries = list(D.entries)
+    for name, v in offsets.items():
+        where = f"data.offsets.{name}"
+        r = outputs.index(name)
+        if isinstance(v, str):
+            try:
+                ex = Expr(v)
+            except ExprError as exc:
+                raise InputError(src, where, f"{exc} in {v!r}") from None
+            missing = ex.names - declared
+            if missing:
+                raise InputError(src, where, f"parameter {sorted(missing)[0]!r} is not declared")
+            entries.append((r, col, ex))
+        else:
+            const[r, col] = _number(src, where, v)
+    out["D"] = _Matrix(const, tuple(entries))
+    return out
+
+
 def model_from_dict(doc, source="<model>"):
     """Validate a parsed model document (CONTRACT §1) and build the :class:`Model`."""
     src = source
@@ -490,6 +579,12 @@ def model_from_dict(doc, source="<model>"):
             raise InputError(src, f"matrices.{k}", f"unknown matrix for a {time} model "
                                                    f"(expected {', '.join(keys)})")
     matrices = {k: _expr_matrix(src, f"matrices.{k}", mats_doc.get(k), *shapes[k]) for k in keys}
+    delay = _delays(src, doc, inputs)
+    data = _data_table(src, doc, inputs, outputs)
+    fit = doc.get("fit", {})
+    if not isinstance(fit, dict):
+        raise InputError(src, "fit", "must be a table (written by identify --save-model; "
+                         "ignored when read)")
 
     noise = doc.get("noise", {})
     if not isinstance(noise, dict) or set(noise) - {"Q", "R"}:
@@ -524,6 +619,9 @@ def model_from_dict(doc, source="<model>"):
     if not parameters:
         raise InputError(src, "parameters", "at least one parameter is needed")
     declared = {par.name for par in parameters}
+    if data["offsets"]:
+        matrices = _with_offsets(src, matrices, data["offsets"], outputs, time, declared)
+        inputs = inputs + data["synthetic"]
     used = set()
     for key, mat in {**matrices, **noise_exprs}.items():
         for r, c, ex in mat.entries:
@@ -538,7 +636,8 @@ def model_from_dict(doc, source="<model>"):
     model = Model(name=str(name), time=time, dt=dt, states=states, inputs=inputs,
                   outputs=outputs, noises=noises, matrices=matrices, Q=Q, R=R, x0=x0, P0=P0,
                   parameters=parameters, source=src, noise=noise_exprs,
-                  extra={k: doc[k] for k in ("simulation", "variants") if k in doc})
+                  extra={k: doc[k] for k in ("simulation", "variants") if k in doc},
+                  delay=delay, data=data, document=doc)
     try:      # expressions must evaluate, finitely, at the start; noise covariances PD
         ev = model.evaluate(model.theta0)
     except EvaluationError as exc:

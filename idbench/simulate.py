@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Dataset, make_maneuver
+from .data import Dataset, make_maneuver, measured_inputs, model_inputs, prepare
 from .errors import InputError
 from .model import model_from_dict
 
@@ -92,31 +92,41 @@ class Scenario:
             _merge(doc, self.doc.get("variants", {}).get(variant, {}))
         return doc
 
-    def simulate(self, seed=None, which="maneuvers"):
+    def simulate(self, seed=None, which="maneuvers", raw=False):
         """Dataset simulated from the truth (θ_true, the file's Q and R), seeded.
         ``which``: "maneuvers" (identification) or "validation" (held-out records, seeded
-        apart from the identification ones)."""
+        apart from the identification ones). The model sees each input through its
+        ``delay`` (and the constant inputs of ``[data] offsets``); the records come back
+        as every method sees them — delayed and detrended as loading a CSV file would —
+        or, with ``raw``, as recorded (what ``idbench simulate`` writes). A file in which
+        no parameter has a ``true`` value (a fitted model file) simulates at the
+        ``initial`` values."""
         sim = self.doc.get("simulation", {})
         seed = int(sim.get("seed", 0) if seed is None else seed)
         truth = self.truth
         theta = truth.theta_true
         if theta is None:
-            raise InputError(self.path, "parameters", "every parameter needs a 'true' value")
+            if any(par.true is not None for par in truth.parameters):
+                raise InputError(self.path, "parameters", "every parameter needs a 'true' "
+                                 "value (or none: then the initial values are simulated)")
+            theta = truth.theta0
         system = truth.system(theta)
         mans = sim.get(which) or ([{"name": "maneuver"}] if which == "maneuvers" else [])
         stream = 0 if which == "maneuvers" else 1000
+        recorded = measured_inputs(truth)
         out = []
         for j, spec in enumerate(mans):
             N = int(spec.get("samples", sim.get("samples", 100)))
             u = np.column_stack([input_design(spec.get("inputs", {}).get(name, {"design": "zero"}),
-                                              N, self.path) for name in truth.inputs]) \
-                if truth.inputs else np.zeros((N, 0))
+                                              N, self.path) for name in recorded]) \
+                if recorded else np.zeros((N, 0))
             x0 = np.asarray(spec.get("initial_state", sim.get("initial_state", truth.x0)), float)
             rng = np.random.default_rng(np.random.SeedSequence([seed, stream + j]))
-            z = simulate_outputs(system, u, x0, rng)
+            z = simulate_outputs(system, model_inputs(truth, u, self.path), x0, rng)
             for k in spec.get("unmeasured", sim.get("unmeasured", [])):
                 z[k, :] = np.nan
-            out.append(make_maneuver(u, z, name=spec.get("name", f"maneuver{j + 1}")))
+            man = make_maneuver(u, z, name=spec.get("name", f"maneuver{j + 1}"))
+            out.append(man if raw else prepare(truth, man, self.path))
         weights = [float(s.get("weight", 1.0)) for s in mans]
         return Dataset.of(out, weights) if out else None
 
@@ -213,7 +223,7 @@ def model_document(scenario, variant=None):
     doc = copy.deepcopy(scenario.doc)
     if variant:
         _merge(doc, doc.get("variants", {}).get(variant, {}))
-    for key in ("simulation", "variants", "bench"):
+    for key in ("simulation", "variants", "bench", "fit"):
         doc.pop(key, None)
     return doc
 

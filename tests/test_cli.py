@@ -32,7 +32,7 @@ def test_identify_prints_contract_json(capsys, tmp_path):
     target = tmp_path / "fit.json"
     code, out, _ = run(capsys, "identify", EXAMPLE / "model.toml", EXAMPLE / "doublet.csv",
                        "--output", target, "--option", "crb=hessian", "--option", "max_iter=30")
-    assert code == 0 and out == ""
+    assert code == 0 and out == f"wrote {target}\n"
     assert json.loads(target.read_text())["parameters"]["a"]["crb"] > 0
 
 
@@ -154,3 +154,151 @@ def test_missing_measurements_are_allowed(capsys, tmp_path):
     code, out, err = run(capsys, "identify", tmp_path / "m.toml", data)
     assert code == 0, err
     assert json.loads(out)["converged"]
+
+
+# -- identify real systems: new keys, new commands, manners -----------------------------
+
+NOISE_DELAY = EXAMPLE.parent / "noise-delay"
+
+
+def test_version_and_help_list_the_choices(capsys):
+    from idbench.method import COMMON_OPTIONS, registry
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out.startswith("idbench ") and out.strip().split()[1][0].isdigit()
+    code, out, _ = run(capsys, "identify", "--help")
+    assert code == 0
+    for name, entry in registry().items():
+        assert f"{name}: " in out, name
+        if entry.cls:
+            for key in entry.cls().all_options():
+                if key not in COMMON_OPTIONS:
+                    assert f"{key} = " in out, (name, key)
+    for key in COMMON_OPTIONS:
+        assert f"{key} = " in out
+    assert "(default " in out and "--save-model" in out
+    code, out, _ = run(capsys, "simulate", "--help")
+    assert code == 0 and "scalar-doublet" in out and "[simulation]" in out
+    code, out, _ = run(capsys, "bench", "--help")
+    assert code == 0 and "bo105-3211" in out and "smoothing-id" in out and "perf" in out
+    code, out, _ = run(capsys, "validate", "--help")
+    assert code == 0 and "--lags" in out and "Ljung" in out
+
+
+def test_simulate_refuses_a_model_without_simulation(capsys, tmp_path):
+    target = tmp_path / "out"
+    code, out, err = run(capsys, "simulate", EXAMPLE / "model.toml", "--output", target)
+    assert code == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "model.toml: simulation: missing" in lines[0], err
+    assert not target.exists()
+
+
+def test_report_prints_where_it_wrote(capsys, tmp_path):
+    root = EXAMPLE.parent.parent / "results"
+    shutil.copy(root / "scaling.csv", tmp_path / "scaling.csv")
+    code, out, err = run(capsys, "report", tmp_path)
+    assert code == 0, err
+    assert out == f"wrote {tmp_path / 'REPORT.md'}\n" and (tmp_path / "REPORT.md").is_file()
+
+
+NEW_MODEL_CASES = [
+    ("delay-unknown-input", lambda t: "delay = { v = 2 }\n" + t, "delay.v"),
+    ("delay-negative", lambda t: "delay = { u = -1 }\n" + t, "delay.u"),
+    ("delay-float", lambda t: "delay = { u = 1.5 }\n" + t, "delay.u"),
+    ("delay-not-table", lambda t: "delay = 3\n" + t, "delay"),
+    ("detrend", lambda t: t + '[data]\ndetrend = "quadratic"\n', "data.detrend"),
+    ("data-key", lambda t: t + '[data]\nfilter = "low"\n', "data.filter"),
+    ("keep", lambda t: t + '[data]\ndetrend = "mean"\nkeep = ["y"]\n', "data.keep"),
+    ("offset-output", lambda t: t + '[data]\noffsets = { y = "h" }\n', "data.offsets.y"),
+    ("offset-undeclared", lambda t: t + '[data]\noffsets = { z = "c" }\n', "data.offsets.z"),
+    ("offset-syntax", lambda t: t + '[data]\noffsets = { z = "h +" }\n', "data.offsets.z"),
+    ("offset-bool", lambda t: t + '[data]\noffsets = { z = true }\n', "data.offsets.z"),
+    ("fit-not-table", lambda t: "fit = 3\n" + t, "fit"),
+]
+
+
+@pytest.mark.parametrize("name, mutate, field", NEW_MODEL_CASES,
+                         ids=[c[0] for c in NEW_MODEL_CASES])
+def test_malformed_new_model_keys(capsys, tmp_path, name, mutate, field):
+    model = tmp_path / "bad.toml"
+    model.write_text(mutate(GOOD_MODEL))
+    line = _expect_bad_input(capsys, tmp_path, ["identify", model, EXAMPLE / "doublet.csv"],
+                             field)
+    assert str(model) in line
+
+
+def test_fit_table_is_ignored_and_offset_parameter_counts_as_used(capsys, tmp_path):
+    model = tmp_path / "m.toml"
+    model.write_text(GOOD_MODEL + '\n[fit]\nmethod = "x"\ncrb = { a = 0.1 }\n')
+    code, out, err = run(capsys, "identify", model, EXAMPLE / "doublet.csv")
+    assert code == 0, err
+    model.write_text(GOOD_MODEL + 'c = { initial = 0.0 }\n[data]\noffsets = { z = "c" }\n')
+    code, out, err = run(capsys, "identify", model, EXAMPLE / "doublet.csv")
+    assert code == 0, err
+    assert set(json.loads(out)["parameters"]) == {"a", "h", "c"}
+
+
+def test_delay_longer_than_the_record(capsys, tmp_path):
+    model = tmp_path / "m.toml"
+    model.write_text("delay = { u = 40 }\n" + GOOD_MODEL)
+    line = _expect_bad_input(capsys, tmp_path, ["identify", model, EXAMPLE / "doublet.csv"],
+                             "delay.u")
+    assert "doublet.csv" in line
+
+
+def test_save_model_errors_write_nothing(capsys, tmp_path):
+    args = ["identify", EXAMPLE / "model.toml", EXAMPLE / "doublet.csv"]
+    (tmp_path / "dir").mkdir()
+    _expect_bad_input(capsys, tmp_path, args + ["--save-model", tmp_path / "dir"], "--save-model")
+    _expect_bad_input(capsys, tmp_path, args + ["--save-model", tmp_path / "out.json"],
+                      "--save-model")
+    copy = tmp_path / "model.toml"
+    shutil.copy(EXAMPLE / "model.toml", copy)
+    code, _, err = run(capsys, "identify", copy, EXAMPLE / "doublet.csv", "--save-model", copy)
+    assert code == 2 and "--save-model" in err and copy.read_text() == GOOD_MODEL
+    code, _, err = run(capsys, "identify", copy, EXAMPLE / "doublet.csv", "--output", copy)
+    assert code == 2 and "--output" in err and copy.read_text() == GOOD_MODEL
+    # a bad model: no fitted file either
+    bad = tmp_path / "bad.toml"
+    bad.write_text("delay = { v = 1 }\n" + GOOD_MODEL)
+    code, _, _ = run(capsys, "identify", bad, EXAMPLE / "doublet.csv",
+                     "--save-model", tmp_path / "fitted.toml")
+    assert code == 2 and not (tmp_path / "fitted.toml").exists()
+
+
+def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
+    """identify a scenario file with --save-model; simulate the fitted file (its
+    [simulation] and true values kept: the same data); identify the written model.toml:
+    the same estimates (the fit starts at them)."""
+    gen = NOISE_DELAY / "generate.toml"
+    data = NOISE_DELAY / "data" / "id_3211.csv"
+    opts = ["--method", "smoothing-ml", "--option", "max_iter=200", "--option", "stop=optimal"]
+    fitted = tmp_path / "fitted.toml"
+    code, out, err = run(capsys, "identify", gen, data, *opts, "--save-model", fitted)
+    assert code == 0, err
+    first = json.loads(out)
+    assert err == f"wrote {fitted}\n"
+    import tomllib
+    doc = tomllib.loads(fitted.read_text())
+    assert doc["fit"]["method"] == "smoothing-ml" and "variants" not in doc
+    for name, par in first["parameters"].items():
+        assert doc["parameters"][name]["initial"] == par["estimate"]
+        assert doc["fit"]["crb"][name] == pytest.approx(par["crb"])
+    assert doc["delay"] == {"u": 3} and doc["data"]["offsets"] == {"pos_m": "c1", "vel_m": "c2"}
+    code, _, err = run(capsys, "simulate", fitted, "--output", tmp_path / "sim")
+    assert code == 0, err
+    assert (tmp_path / "sim" / "id_3211.csv").read_text() == data.read_text()
+    assert "[fit]" not in (tmp_path / "sim" / "model.toml").read_text()
+    code, out, err = run(capsys, "identify", tmp_path / "sim" / "model.toml",
+                         tmp_path / "sim" / "id_3211.csv", *opts)
+    assert code == 0, err
+    again = json.loads(out)
+    for name, par in first["parameters"].items():
+        assert again["parameters"][name]["estimate"] == pytest.approx(
+            par["estimate"], abs=1e-3 * par["crb"]), name
+    # the fitted file also validates, and identify from it changes nothing
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps(first))
+    code, out, err = run(capsys, "validate", fitted, fit, NOISE_DELAY / "data" / "val_sweep.csv")
+    assert code == 0, err
+    assert json.loads(out)["maneuvers"][0]["white"] is True

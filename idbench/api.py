@@ -1,0 +1,117 @@
+"""The Python API (README, docs/api.md): the functions ``idbench identify`` runs.
+
+    model = idbench.load_model("model.toml")
+    data = idbench.load_data(model, ["m1.csv", "m2.csv"], weights=[1, 0.5])
+    fit = idbench.identify(model, data, method="smoothing-ml", steady_state=True)
+    print(fit.summary()); fit.to_frame(); fit.conf_int(0.05)
+    fit.validate(["m3.csv"]); fit.simulate(["m3.csv"]); fit.save_model("fitted.toml")
+
+``identify`` returns the :class:`~idbench.result.FitResult` of the method with the model,
+the data and the CPU seconds attached; ``fit.to_json()`` is the JSON object the command
+line prints.
+"""
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Union
+
+from .errors import InputError
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    import pandas as pd
+
+    from .data import Dataset, Maneuver
+    from .model import Model
+    from .result import FitResult
+
+PathLike = Union[str, "os.PathLike[str]"]
+Record = Union[PathLike, "pd.DataFrame", "Maneuver"]
+
+__all__ = ["load_model", "load_data", "identify", "run_method"]
+
+
+def load_model(path: PathLike) -> Model:
+    """Read and validate a model (or scenario) TOML file (docs/model-files.md); an
+    :class:`~idbench.errors.InputError` names the file and the field of a bad one."""
+    from .model import load_model as _load
+    return _load(path)
+
+
+def _record(model: Model, item: Record, index: int, name: str | None) -> Maneuver:
+    from .data import Maneuver, load_csv, prepare, read_frame
+    if isinstance(item, Maneuver):
+        return item
+    if isinstance(item, (str, os.PathLike)):
+        return load_csv(item, model)
+    if hasattr(item, "columns") and hasattr(item, "to_numpy"):
+        label = name or f"frame{index + 1}"
+        return prepare(model, read_frame(item, model, label), source=label)
+    raise TypeError(f"data item {index}: expected a path, a pandas DataFrame or a Maneuver, "
+                    f"got {type(item).__name__}")
+
+
+def load_data(model: Model, paths_or_frames: Record | Iterable[Record],
+              weights: Sequence[float] | None = None,
+              names: Sequence[str] | None = None) -> Dataset:
+    """One maneuver per CSV file path or pandas DataFrame (columns named as the model's
+    inputs and outputs, an optional ``time``; docs/data-files.md), with the model file's
+    delays and detrending applied, as a :class:`~idbench.data.Dataset` with the weights α_j
+    (default 1 each). ``names`` names the frames (default ``frame1``, …; a file is named by
+    its stem). A Dataset is returned unchanged."""
+    from .data import Dataset
+    if isinstance(paths_or_frames, Dataset):
+        return paths_or_frames
+    if isinstance(paths_or_frames, (str, os.PathLike)) or hasattr(paths_or_frames, "columns"):
+        paths_or_frames = [paths_or_frames]
+    items = list(paths_or_frames)
+    if not items:
+        raise InputError("option", "data", "at least one data file or frame is needed")
+    names = list(names) if names is not None else [None] * len(items)
+    mans = [_record(model, it, i, names[i] if i < len(names) else None)
+            for i, it in enumerate(items)]
+    return Dataset.of(mans, list(weights) if weights else None)
+
+
+def _option_text(value: Any) -> str:
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def run_method(model: Model, dataset: Dataset, method: str,
+               pairs: Sequence[str] | dict) -> FitResult:
+    """The fit ``identify`` (both the command and the function) makes: the method's options
+    parsed from "KEY=VALUE" strings (or a dict of strings), the method run and timed
+    (process CPU seconds), model and data attached to the result."""
+    import numpy as np
+
+    from .method import get_method
+    from .problem import Problem
+    meth = get_method(method)
+    options = meth.parse_options(pairs)
+    problem = Problem(model, dataset)
+    start = time.process_time()
+    result = meth.fit(problem, options)
+    cpu = time.process_time() - start
+    if not np.isfinite(result.cost) and result.iterations == 0:
+        raise InputError(model.source, "parameters", "the cost is not finite at the start "
+                         "values (unstable or unobservable model?)")
+    return result.attach(model, dataset, cpu)
+
+
+def identify(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
+             method: str = "smoothing-id", *, weights: Sequence[float] | None = None,
+             **options: Any) -> FitResult:
+    """Identify the model's parameters from the data (paths, DataFrames or a Dataset) with
+    ``method`` (``idbench list``; default smoothing-id) and its options as keywords
+    (``crb="hessian"``, ``steady_state=True``, ``max_iter=30``; checked like
+    ``--option KEY=VALUE``). Returns the :class:`~idbench.result.FitResult` — ``summary()``,
+    ``to_frame()``, ``conf_int()``, ``simulate()``, ``validate()``, ``save_model()``,
+    ``to_json()`` (the command's JSON)."""
+    from .model import Model as _Model
+    if not isinstance(model, _Model):
+        model = load_model(model)
+    dataset = load_data(model, data, weights)
+    pairs = {k: _option_text(v) for k, v in options.items() if v is not None}
+    return run_method(model, dataset, method, pairs)
+
