@@ -48,11 +48,13 @@ def informed(C):
     return np.max(np.abs(C), axis=1, initial=0.0) > NO_INFORMATION * scale
 
 
-def optimality(C, g):
+def optimality(C, g, held=None):
     """The first-order test at a point, in CRB units: with Δ = C⁻¹g (the remaining Newton
     step) and σ = sqrt(diag C⁻¹) (the CRB), returns (crb, max_i |Δ_i|/σ_i, positive
     definite). Parameters on which C has no information get σ = inf and do not count;
-    (inf…, inf, False) when C restricted to the others is not positive definite."""
+    parameters ``held`` on a bound that the gradient pushes against (the KKT condition
+    holds there) are left out of the step: Δ is the free parameters' Newton step given
+    them. (inf…, inf, False) when C restricted to the others is not positive definite."""
     size = g.size
     crb = np.full(size, math.inf)
     if C is None or not np.all(np.isfinite(C)) or not np.all(np.isfinite(g)):
@@ -66,12 +68,35 @@ def optimality(C, g):
         return crb, math.inf, False
     sigma = np.sqrt(np.clip(np.diag(Ci), 1e-300, None))
     crb[ok] = sigma
-    return crb, float(np.max(np.abs(Ci @ g[ok]) / sigma)), True
+    free = ok & ~(np.zeros(size, bool) if held is None else held)
+    if not free.any():
+        return crb, 0.0, True
+    step = spd_solve(C[np.ix_(free, free)], g[free])
+    return crb, float(np.max(np.abs(step) / crb[free])), True
 
 
-def verdict(C, g, names, label):
+def covariance(C):
+    """C⁻¹ on the parameters C informs (NaN rows and columns for the others); None when C
+    is missing or not positive definite there. The estimates' covariance behind the CRBs."""
+    if C is None or not np.all(np.isfinite(C)):
+        return None
+    ok = informed(C)
+    out = np.full(C.shape, np.nan)
+    try:
+        out[np.ix_(ok, ok)] = spd_inverse(C[np.ix_(ok, ok)])
+    except LinAlgError:
+        return None
+    return out
+
+
+def held_at_bounds(x, g, lo, hi):
+    """Parameters on a bound with the gradient pushing outward (−g points out of the box)."""
+    return ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+
+
+def verdict(C, g, names, label, held=None):
     """(crb, optimality, converged-at-optimum, message) of the answer (docs/methods.md)."""
-    crb, opt, pd = optimality(C, g)
+    crb, opt, pd = optimality(C, g, held)
     if not pd:
         return crb, opt, False, f"{label} not positive definite at the answer: not a minimum"
     none = [n for n, i in zip(names, informed(C)) if not i]
@@ -79,6 +104,16 @@ def verdict(C, g, names, label):
     if opt <= OPTIMAL_STEP:
         return crb, opt, True, f"optimal: remaining Newton step {opt:.1e} CRB{note}"
     return crb, opt, False, f"not optimal: remaining Newton step {opt:.2g} CRB{note}"
+
+
+def judge(converged, message, C, g, names, label, stop, held=None):
+    """The answer's verdict for a run that stopped with (converged, message): the CRB and
+    optimality from curvature C; with ``stop="optimal"`` converged also needs the
+    first-order test (:func:`verdict`). Returns (converged, message, crb, optimality)."""
+    crb, opt, optimal, said = verdict(C, g, names, label, held)
+    if stop == "optimal" and converged and optimal:
+        return True, said, crb, opt
+    return converged and (optimal or stop != "optimal"), message + "; " + said, crb, opt
 
 
 class ObjectiveError(ArithmeticError):
@@ -116,6 +151,7 @@ class Objective:
     cost_floor = None            # a known lower bound of the cost (0 for a sum of squares)
     accept_ties = False          # step control accepts a trial with an equal merit
     driver = None                # the objective's own choice of driver (None: the method's)
+    note = ""                    # a warning the result's message ends with ("; warning: …")
 
     def __init__(self, problem, options):
         self.problem = problem
@@ -276,13 +312,15 @@ class Run:
     crb: np.ndarray | None = None
     crb_method: str = ""
     optimality: float = math.nan   # the remaining Newton step in CRB units (max over θ)
+    covariance: np.ndarray | None = None   # of the estimates (θ and extras), behind the CRB
 
 
 def gauss_newton(objective, max_iter, tol, stop="paper"):
     """The Gauss–Newton / Newton driver with step halving (module docstring). ``stop``:
     "paper" — J unchanged in four significant digits (or by ``tol``), with the predicted
     decrease as guard; "optimal" — the remaining Newton step, with the declared curvature,
-    below OPTIMAL_STEP CRB in every parameter (:func:`optimality`)."""
+    below OPTIMAL_STEP CRB in every parameter (:func:`optimality`), and the relative change
+    of J below ``tol`` when one is given."""
     problem, p = objective.problem, objective.p
     lo, hi = objective.bounds()
     x = objective.start()
@@ -315,7 +353,9 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             converged = (converged_by(point.merit, point.merit - predicted, tol)
                          or predicted <= 1e-12 * abs(point.merit))
             if stop == "optimal":
-                converged = optimality(point.curvature, point.gradient)[1] <= OPTIMAL_STEP
+                converged = optimality(point.curvature, point.gradient,
+                                       held_at_bounds(point.x, point.gradient, lo, hi))[1] \
+                    <= OPTIMAL_STEP
             message = ("no lower cost along the Gauss–Newton step, which predicts no "
                        "further decrease" if converged else "step halving found no lower cost")
             break
@@ -327,26 +367,25 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
         it += 1
         d_new = objective.direction(new, lo, hi)
         trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
-        if stop == "optimal":
-            done = optimality(new.curvature, new.gradient)[1] <= OPTIMAL_STEP
-        else:
-            done = converged_by(point.cost, new.cost, tol,
-                                predicted=objective.stop_guard(new, d_new))
+        done = stop != "optimal" or optimality(
+            new.curvature, new.gradient, held_at_bounds(new.x, new.gradient, lo, hi))[1] \
+            <= OPTIMAL_STEP
+        if stop != "optimal" or tol is not None:     # an explicit tol applies as well
+            done = done and converged_by(point.cost, new.cost, tol,
+                                         predicted=objective.stop_guard(new, d_new))
         point, d = new, d_new
         if done:
             converged, message = True, stop_message(tol)
             break
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
-    crb, opt, optimal, said = verdict(objective.final_curvature(point), point.gradient,
-                                      objective.names, objective.curvature_label or "curvature")
-    if stop == "optimal" and converged and optimal:
-        message = said
-    else:
-        converged = converged and (optimal or stop != "optimal")
-        message += "; " + said
+    final = objective.final_curvature(point)
+    converged, message, crb, opt = judge(converged, message, final, point.gradient,
+                                         objective.names,
+                                         objective.curvature_label or "curvature", stop,
+                                         held_at_bounds(point.x, point.gradient, lo, hi))
     return Run(point, point.x, converged, it, trace, message, gradient_passes, crb,
-               optimality=opt)
+               optimality=opt, covariance=covariance(final))
 
 
 @contextmanager
@@ -419,7 +458,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     if stop == "optimal" or crb == "hessian":
         hess = exact_hessian(qn.theta)
     for _ in range(POLISH_ROUNDS if stop == "optimal" else 0):
-        opt = optimality(hess, qn.gradient)[1]
+        opt = optimality(hess, qn.gradient, held_at_bounds(qn.theta, qn.gradient, *bounds))[1]
         if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
             break   # optimal, out of iterations, or no Hessian to restart from
         qn = quasi_newton(evaluate, qn.theta, max_iter - iterations, tol or OPTIMAL_TOL,
@@ -432,17 +471,16 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     point = last.get(qn.theta.tobytes()) or safely(objective.evaluate, qn.theta)
     message, converged, opt = qn.message, qn.converged, math.nan
     if hess is not None:
-        exact, opt, optimal, said = verdict(hess, qn.gradient, objective.names, "Hessian")
-        if stop == "optimal" and converged and optimal:
-            message = said
-        else:
-            converged = converged and (optimal or stop != "optimal")
-            message += "; " + said
+        converged, message, exact, opt = judge(
+            converged, message, hess, qn.gradient, objective.names, "Hessian", stop,
+            held_at_bounds(qn.theta, qn.gradient, *bounds))
+    cov = covariance(hess) if crb != "bfgs" else None
     if crb == "bfgs" and updates == 0 and H0 is None:
         bounds = np.full(objective.size, np.inf)   # H is still the identity: no bound
         message += "; no rank-two update was made: CRB unknown (use crb=hessian)"
     elif crb == "bfgs":
         bounds = np.sqrt(np.clip(np.diag(qn.inverse_hessian), 0, None))
+        cov = qn.inverse_hessian
         if updates < objective.size and H0 is None:
             message += (f"; BFGS matrix from {updates} updates for "
                         f"{objective.size} parameters: CRB rough (crb=hessian is exact)")
@@ -452,7 +490,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
         point = Point(qn.theta, qn.cost, qn.gradient)
     return Run(point, qn.theta, converged, iterations, trace, message, measured[0], bounds,
                "BFGS matrix (paper eq. 36; approximate)" if crb == "bfgs"
-               else objective.hessian_label, opt)
+               else objective.hessian_label, opt, cov)
 
 
 def curvature_crb(objective, point, message):
@@ -473,6 +511,7 @@ def build_result(method, objective, run, crb_method=None):
     if crb is None:
         crb, message = curvature_crb(objective, run.point, message)
     x0s = tuple(objective.initial_states(run.point)) if run.point is not None else ()
+    message += objective.note
     return FitResult(method=method.name, names=problem.model.names,
                      estimates=np.array(run.x[:p], dtype=float), crb=np.asarray(crb)[:p],
                      cost=run.point.cost if run.point is not None else math.inf,
@@ -483,18 +522,20 @@ def build_result(method, objective, run, crb_method=None):
                      message=message, options=dict(objective.options),
                      optimality=run.optimality,
                      bounds=tuple(b[:p] for b in objective.bounds()),
+                     covariance=(None if run.covariance is None
+                                 else np.array(run.covariance[:p, :p])),
                      crb_method=crb_method or run.crb_method or objective.curvature_label)
 
 
 def drive(method, objective, options):
     """Run ``method.driver`` on the objective and build the FitResult."""
-    stop = options.get("stop", "paper")
+    stop = options.get("stop", "optimal")
     driver = objective.driver or method.driver
     if driver == "gauss-newton":
         run = gauss_newton(objective, options["max_iter"], options["tol"], stop)
     elif driver == "quasi-newton":
         run = quasi_newton_run(objective, options["max_iter"], options["tol"],
-                               crb=options.get("crb", "bfgs"),
+                               crb=options.get("crb", "hessian"),
                                initial_hessian=options.get("initial_hessian", "identity"),
                                stop=stop)
     else:

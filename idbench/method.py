@@ -55,12 +55,13 @@ class Option:
 
 COMMON_OPTIONS = {
     "max_iter": Option(int, 50, "iteration limit"),
-    "tol": Option(float, None, "relative change of J that stops; default: the paper's rule "
-                                 "(J unchanged in four significant digits)"),
-    "stop": Option(str, "paper", "when to stop: 'optimal' — the remaining Newton step is below "
-                   "1e-3 CRB in every parameter (converged means optimal); 'paper' — J "
+    "tol": Option(float, None, "relative change of J that ends the iterations (stop=paper: "
+                                 "default J unchanged in four significant digits; "
+                                 "stop=optimal: default 1e-12, then the optimality test)"),
+    "stop": Option(str, "optimal", "when to stop: 'optimal' — the remaining Newton step is "
+                   "below 1e-3 CRB in every parameter (converged means optimal); 'paper' — J "
                    "unchanged in four significant digits (the paper's rule, or tol)",
-                   ("paper", "optimal")),
+                   ("optimal", "paper")),
 }
 
 

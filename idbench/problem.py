@@ -5,6 +5,7 @@ from collections import Counter
 
 import numpy as np
 
+from .errors import InputError
 from .linalg import spd_inverse
 from .smoother import Workspace
 
@@ -27,6 +28,23 @@ class Problem:
         self.prior_mean, self.prior_weight = model.prior()
         self.passes = Counter()
         self.workspace = Workspace()
+        self._check_enough_data()
+
+    def _check_enough_data(self):
+        """Ill-posed inputs are said, not fitted: no measurement at all, or no more scalar
+        measurements than unknowns (θ, plus each maneuver's x_0 unless it is known)."""
+        mans = self.dataset.maneuvers
+        where = ", ".join(m.name for m in mans)
+        measured = sum(int(np.count_nonzero(m.mask)) for m in mans)
+        if measured == 0:
+            raise InputError(where, "outputs", "no measurement at all (every output cell is "
+                             "missing)")
+        unknowns = self.model.p + (0 if self.x0_known else self.model.n * len(mans))
+        if measured <= unknowns:
+            raise InputError(where, "rows", f"{measured} scalar measurements for {unknowns} "
+                             f"unknowns ({self.model.p} parameters"
+                             + ("" if self.x0_known else " and the initial states")
+                             + "): too few to identify them")
 
     def prior_term(self, theta):
         """½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) and its gradient (Θ diagonal, 0 weight without prior)."""

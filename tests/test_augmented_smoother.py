@@ -239,7 +239,7 @@ def test_crb_within_5_percent_of_hessian_bound(variant):
 
 def test_scalar_iterations_paper_rule(capsys):
     model, ds = scalar()
-    aug, problem = fit("augmented-smoother", model, ds)
+    aug, problem = fit("augmented-smoother", model, ds, stop="paper")
     with capsys.disabled():
         print(f"\naugmented-smoother, scalar-doublet seed 1 correct-q: {aug.iterations} "
               f"iterations (paper: 4), θ = {aug.estimates}, CRB = {aug.crb}")

@@ -18,7 +18,8 @@ def test_smoother_recovers_each_maneuvers_initial_state_without_parameters():
         {"estimate_initial_state": "true", "steady_state": "true"}))
     assert r_si.converged and r_ml.converged
     assert r_si.estimates.size == 2  # θ only: the x0 come with the smoothing pass
-    assert r_si.gradient_passes == 3 and r_ml.gradient_passes == 3 * (2 + 1 + 1)
+    # Newton (the default): per maneuver one smoothing pass and one tangent pass
+    assert r_si.gradient_passes == 3 * 2 and r_ml.gradient_passes == 3 * (2 + 1 + 1)
     truth = [3.0, -2.0, 1.0]
     x0_si = np.array(r_si.initial_states).ravel()
     x0_ml = np.array(r_ml.initial_states).ravel()

@@ -22,13 +22,13 @@ import math
 import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
-                            stop_message, build_result, refuse_noise_parameters)
+                            build_result, judge, refuse_noise_parameters, stop_message)
 from idbench.errors import InputError
 from idbench.expr import affine_form
 from idbench.kernels import rts_covariances
 from idbench.linalg import spd_solve
 from idbench.method import Method
-from idbench.optimize import converged_by, crb_from_information, hessian_by_differences, max_step
+from idbench.optimize import converged_by, hessian_by_differences, max_step
 from idbench.result import Iteration
 from idbench.smoother import kalman, pattern_matrices, smooth
 
@@ -157,17 +157,15 @@ class EMObjective(Objective):
             raise ObjectiveError("E-step not finite")
         return M, b
 
-    def observed_crb(self, theta, message):
-        """sqrt(diag(I_obs⁻¹)), I_obs by central differences of Mθ − b (2p E-steps)."""
+    def observed_information(self, theta):
+        """I_obs by central differences of the gradient Mθ − b (2p E-steps)."""
         def gradient(th):
             try:
                 M, b = self.e_step(th, kind="_hessian")
             except FAILURES:
                 return np.full(self.p, np.nan)
             return M @ th - b
-        crb, ok = crb_from_information(hessian_by_differences(gradient, theta))
-        return crb, message + ("" if ok else "; observed information not positive definite: "
-                               "CRB infinite")
+        return hessian_by_differences(gradient, theta)
 
     def initial_states(self, point):
         """x̂_0 of every maneuver, kept with the answer by :meth:`ExpectationMaximization.fit`."""
@@ -238,11 +236,13 @@ class ExpectationMaximization(Method):
                 message = ("the likelihood fell in an EM step (numerical trouble)" if rise
                            else stop_message(tol))
                 break
-        crb, message = obj.observed_crb(point.x, message)
+        converged, message, crb, opt = judge(converged, message,
+                                             obj.observed_information(point.x), point.gradient,
+                                             obj.names, "observed information", options["stop"])
         s = problem.model.system(point.x)
         point.data["x0"] = tuple(smooth(s, man, problem.x0bar, problem.P0inv,
                                         x0_known=problem.x0_known).x[0]
                                  for man in problem.dataset.maneuvers)
         passes["smoother"] += len(problem.dataset.maneuvers)
         return build_result(self, obj, Run(point, point.x, converged, it, trace, message,
-                                           gradient_passes, crb, CRB_METHOD))
+                                           gradient_passes, crb, CRB_METHOD, opt))

@@ -57,6 +57,8 @@ from __future__ import annotations
 import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
+from idbench import filtering as flt
+from idbench.errors import InputError
 from idbench.filter_ml import FAILURES, Setup, filter_pass, sensitivities, settings
 from idbench.method import Method, Option
 
@@ -76,9 +78,30 @@ class FilterErrorObjective(Objective):
                                     "use sensitivity=perturbation, or smoothing-ml")
         self.setup = Setup(problem, st)
         model = problem.model
+        if st.steady:
+            self._check_steady_filter(model)
+        self.note = ("; warning: the steady-state filter starts at x̄_0 with the initial "
+                     "state neither known nor estimated: its transient is not modeled "
+                     "(estimate_initial_state=true or steady_state=false)"
+                     if st.steady and not st.x0_est and not problem.x0_known else "")
         if st.x0_est:
             self.extra_names = tuple(f"x0[{j}].{s}" for j in range(len(self.setup.mans))
                                      for s in model.states)
+
+    @staticmethod
+    def _check_steady_filter(model):
+        """The steady-state filter must exist at the start values: an input error naming
+        the poles outside the unit circle otherwise."""
+        system = model.system(model.theta0)
+        try:
+            flt.steady_gains(system)
+        except FAILURES:
+            poles = [lam for lam in np.linalg.eigvals(system.Phi) if abs(lam) >= 1.0]
+            said = ", ".join(f"{complex(lam):.4g}" for lam in poles) or "none"
+            raise InputError(model.source, "parameters", "no steady-state Kalman filter at "
+                             f"the start values (discrete poles on or outside the unit "
+                             f"circle: {said}); use other start values or "
+                             "steady_state=false") from None
 
     def extra_start(self):
         return np.concatenate([self.setup.x0bar] * (len(self.extra_names) // self.setup.n)

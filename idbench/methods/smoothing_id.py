@@ -63,7 +63,7 @@ class SmoothingObjective(Objective):
         super().__init__(problem, options)
         refuse_noise_parameters(problem, "smoothing-id", J_STAR_NO_NOISE)
         self.steady = options["steady_state"]
-        newton = options.get("optimizer", "bfgs") == "newton"
+        newton = options.get("optimizer", "newton") == "newton"
         self.driver = "gauss-newton" if newton else "quasi-newton"
         self.curvature = "hessian" if newton else "none"
 
@@ -102,11 +102,11 @@ class SmoothingIdentification(Method):
     options = {
         "steady_state": Option(bool, False, "freeze the smoother's gains once the backward "
                                "Riccati recursion has converged (exact to 1e-13)"),
-        "optimizer": Option(str, "bfgs", "Newton steps with the exact Hessian (tangent pass) "
-                            "or the paper's rank-two BFGS update", ("newton", "bfgs")),
-        "crb": Option(str, "bfgs", "Cramér–Rao bound from the final BFGS matrix (paper eq. 36; "
-                      "approximate) or from the exact Hessian (tangent pass); Newton always "
-                      "uses the exact Hessian", ("bfgs", "hessian")),
+        "optimizer": Option(str, "newton", "Newton steps with the exact Hessian (tangent "
+                            "pass) or the paper's rank-two BFGS update", ("newton", "bfgs")),
+        "crb": Option(str, "hessian", "Cramér–Rao bound from the exact Hessian (tangent pass) "
+                      "or from the final BFGS matrix (paper eq. 36; approximate, BFGS only)",
+                      ("hessian", "bfgs")),
         "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
                                   "(the paper) or the inverse of the exact Hessian at the "
                                   "start", ("identity", "differences")),

@@ -9,7 +9,7 @@ smoother's own information matrix AᵀA, which the backward information filter f
     ln|AᵀA| = Σ_{k=1}^{N−1} ln|C_k| + ln|S_{0|0} + P_0⁻¹|,   C_k = Q⁻¹ + ΓwᵀS_{k|k}Γw,
 
 per maneuver (a diffuse P_0 gives the diffuse likelihood), J_T = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) +
-Σ_j α_j NLL_j. Its gradient for all parameters: J*'s envelope gradient (paper eq. 7) plus
+Σ_j α_j NLL_j, reported without the constant ½ m ln 2π (as filter-error-ml reports it). Its gradient for all parameters: J*'s envelope gradient (paper eq. 7) plus
 the adjoint of the backward Riccati recursion of S_{k|k} and its pivots (one reverse sweep
 over n×n matrices; in steady state one adjoint Lyapunov equation), pulled back to θ
 through the same matrix derivatives (idbench.likelihood). Noise covariances may hold
@@ -34,6 +34,11 @@ class LikelihoodObjective(Objective):
     def __init__(self, problem, options):
         super().__init__(problem, options)
         self.steady = options["steady_state"]
+        # ½ Σ_j α_j m_j ln 2π (m_j scalar measurements) is left out of the reported cost, as
+        # filter-error-ml and statsmodels-ml leave it out: all three report the same J
+        self.constant = 0.5 * np.log(2 * np.pi) * sum(
+            a * float(np.count_nonzero(man.mask))
+            for man, a in zip(problem.dataset.maneuvers, problem.dataset.weights))
 
     def evaluate(self, x, curvature=True):
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
@@ -46,7 +51,7 @@ class LikelihoodObjective(Objective):
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
             raise ObjectiveError(f"likelihood cannot be computed: {exc}") from None
         pr.passes["smoother"] += len(pr.dataset.maneuvers)
-        J += nll
+        J += nll - self.constant
         if not np.isfinite(J) or not np.all(np.isfinite(grad)):
             raise ObjectiveError("likelihood not finite")
         return Point(x, float(J), g + grad, data=tuple(x0s))

@@ -17,14 +17,11 @@ exact likelihood on the scale of filter-error-ml's ``steady_state=false`` cost, 
 report the same J — and ∇J by statsmodels' score (forward differences of the loglike; no
 complex step: idbench's expressions are real). Fit: statsmodels' own optimizer,
 ``MLEModel.fit`` (L-BFGS-B) for one maneuver of weight 1 without θ prior, else scipy's
-L-BFGS-B on J; the result by ``idbench.driver.build_result``. CRB = sqrt(diag(cov)) of
-statsmodels' covariance: ``crb=hessian`` (default) the inverse numerical Hessian
-(``cov_type='approx'``, centered differences of the score), ``crb=opg`` the outer product
-of the per-observation gradients.
-
-Passes: ``filter`` += 1 per loglike (loglikeobs, filter, smooth) call, i.e. per Kalman
-filter through one maneuver; one cost and gradient: p + 2 per maneuver (measured). The
-trace holds J and θ after every optimizer iteration (gradients at the start and the end).
+L-BFGS-B on J; the result by ``idbench.driver.build_result``. CRB from statsmodels'
+covariance: ``crb=hessian`` (default) the inverse numerical Hessian (``cov_type='approx'``)
+or ``crb=opg`` (outer product of gradients). Passes: ``filter`` += 1 per loglike call (one
+Kalman filter through one maneuver); one cost and gradient: p + 2 per maneuver (measured).
+The trace holds J and θ after every optimizer iteration (gradients at start and end).
 """
 from __future__ import annotations
 
@@ -35,7 +32,8 @@ import warnings
 
 import numpy as np
 
-from idbench.driver import NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run, build_result
+from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
+                            build_result, judge)
 from idbench.errors import InputError
 from idbench.method import Method, Option
 from idbench.result import Iteration
@@ -241,9 +239,11 @@ class StatsmodelsML(Method):
         if np.array_equal(trace[-1].theta, theta):      # the answer replaces its own entry
             trace.pop()
         trace.append(Iteration(len(trace), J_end, theta.copy(), g_end))
-        diag = np.diag(cov) if cov.ndim == 2 else np.full(p, np.nan)
-        crb = np.where(np.isfinite(diag) & (diag >= 0), np.sqrt(np.abs(diag)), math.inf)
+        info = (np.linalg.pinv(cov) if cov.ndim == 2 and np.all(np.isfinite(cov))
+                else np.full((p, p), np.nan))       # the information statsmodels' CRB inverts
+        converged, message, crb, opt = judge(converged, message, info, g_end, obj.names,
+                                             "information", options["stop"])
         message += f"; CRB from {crb_method}"
         return build_result(self, obj, Run(Point(theta, float(J_end), g_end), theta, converged,
                                            iterations, trace, message, gradient_passes, crb,
-                                           crb_method))
+                                           crb_method, opt))
