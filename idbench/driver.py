@@ -152,6 +152,7 @@ class Objective:
     accept_ties = False          # step control accepts a trial with an equal merit
     driver = None                # the objective's own choice of driver (None: the method's)
     note = ""                    # a warning the result's message ends with ("; warning: …")
+    initial_hessian = None       # quasi-Newton H_0: "differences" = from hessian() (None: option)
 
     def __init__(self, problem, options):
         self.problem = problem
@@ -451,8 +452,14 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     if initial_hessian == "differences":
         H0 = inverse_hessian_guess(exact_hessian(x0))
     bounds = objective.bounds()
+    p = objective.p
+
+    def entry(i, f, x, g):      # the trace holds θ (extras such as initial states left out)
+        return Iteration(i, f, x[:p].copy(), g[:p].copy())
+
     qn = quasi_newton(evaluate, x0, max_iter, tol if stop == "paper" or tol is not None
-                      else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor)
+                      else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor,
+                      iteration=entry)
     trace, iterations, updates = list(qn.trace), qn.iterations, qn.updates
     hess = None
     if stop == "optimal" or crb == "hessian":
@@ -462,7 +469,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
         if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
             break   # optimal, out of iterations, or no Hessian to restart from
         qn = quasi_newton(evaluate, qn.theta, max_iter - iterations, tol or OPTIMAL_TOL,
-                          bounds=bounds, H0=inverse_hessian_guess(hess))
+                          bounds=bounds, H0=inverse_hessian_guess(hess), iteration=entry)
         trace += [Iteration(iterations + t.iteration, t.cost, t.theta, t.gradient)
                   for t in qn.trace[1:]]
         iterations += qn.iterations
@@ -536,7 +543,8 @@ def drive(method, objective, options):
     elif driver == "quasi-newton":
         run = quasi_newton_run(objective, options["max_iter"], options["tol"],
                                crb=options.get("crb", "hessian"),
-                               initial_hessian=options.get("initial_hessian", "identity"),
+                               initial_hessian=objective.initial_hessian
+                               or options.get("initial_hessian", "identity"),
                                stop=stop)
     else:
         raise ValueError(f"{method.name}: unknown driver {driver!r}")

@@ -49,8 +49,9 @@ PERF_COLUMNS = ["implementation", "n", "m", "nu", "p", "N", "seconds", "peak_mb"
                 "baseline_mb", "model"]
 SCALING_COLUMNS = ["study", "method", "n", "p", "N", "seconds", "q25_s", "q75_s", "repeats"]
 IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
-                   "augmented-smoother", "statsmodels-loglike", "statsmodels-score",
-                   "filterpy-filter-smoother")
+                   "filter-error-ml-adjoint", "filter-error-ml-adjoint-exact",
+                   "smoothing-ml-steady", "smoothing-ml", "augmented-smoother",
+                   "statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
 SIZES = (1000, 10000, 100000, 1000000)
 QUICK_SIZES = (10000,)
 MEMORY_SIZES = SIZES           # steady smoother, BO-105, each in its own child process
@@ -231,7 +232,7 @@ def flops(impl, d, N, exact_steps=None):
     if impl == "filterpy-filter-smoother":
         return float(N * (8 * n ** 3 + 8 * n * n * m + 6 * n * m * m + 2 * m ** 3 + 2 * n * n
                           + 2 * n * nu + 4 * n * m) + N * (12 * n ** 3 + 4 * n * n))
-    raise ValueError(f"no flop model for {impl!r}")
+    return math.nan     # no flop model (the adjoint and likelihood rows): no fraction of peak
 
 
 # -- workloads -------------------------------------------------------------------------
@@ -292,7 +293,16 @@ def _calls(model, man):
     calls = {"smoothing-id": method_call(si, {"steady_state": "false"}),
              "smoothing-id-steady": method_call(si, {"steady_state": "true"}),
              "filter-error-ml": method_call(ml, {"steady_state": "true",
-                                                 "sensitivity": "analytic"}),
+                                                 "sensitivity": "analytic",
+                                                 "gradient": "sensitivity"}),
+             "filter-error-ml-adjoint": method_call(ml, {"steady_state": "true",
+                                                         "gradient": "adjoint"}),
+             "filter-error-ml-adjoint-exact": method_call(ml, {"steady_state": "false",
+                                                               "gradient": "adjoint"}),
+             "smoothing-ml-steady": method_call(get_method("smoothing-ml"),
+                                                {"steady_state": "true"}),
+             "smoothing-ml": method_call(get_method("smoothing-ml"),
+                                         {"steady_state": "false"}),
              "augmented-smoother": method_call(aug, {})}
     try:
         sm = get_method("statsmodels-ml")
@@ -506,13 +516,13 @@ def _pick(rows, impl, label, N):
 
 
 def summary(rows, peak, peak_n=PEAK_N):
-    """perf.md: the issue-7 goals against the measured rows (BO-105 at N = 1e5 when
+    """perf.md: the speed goals against the measured rows (BO-105 at N = 1e5 when
     measured, else the largest N of the run)."""
     Ns = sorted({r[5] for r in rows if r[16] == "bo105"})
     N = 100000 if 100000 in Ns else Ns[-1]
     get = lambda impl, n_=N, label="bo105": _pick(rows, impl, label, n_)
     si, ex = get("smoothing-id-steady"), get("smoothing-id")
-    lines = ["# Performance against peers and the machine's limit (issue 7)", "",
+    lines = ["# Performance against peers and the machine's limit", "",
              f"Single-core peak (one single-threaded {peak_n}×{peak_n} DGEMM, best of 5): "
              f"**{peak / 1e9:.1f} GFLOP/s**. Times are process CPU seconds per cost + "
              "gradient, BLAS pinned to one thread, medians of interleaved repeats "
@@ -523,8 +533,9 @@ def summary(rows, peak, peak_n=PEAK_N):
     for impl in IMPLEMENTATIONS:
         r = get(impl)
         if r:
-            lines.append(f"| {impl} | {r[6]:.4g} | {'yes' if r[10] else 'no'} | {r[8]:.3g} | "
-                         f"{r[11]:.3g} | {100 * r[9]:.2f} % |")
+            flop = (f"{r[8]:.3g} | {r[11]:.3g} | {100 * r[9]:.2f} %" if math.isfinite(r[8])
+                    else "– | – | –")
+            lines.append(f"| {impl} | {r[6]:.4g} | {'yes' if r[10] else 'no'} | {flop} |")
     lines += ["", "## Goals", "", "| goal | measured | target | met |", "|---|---|---|---|"]
 
     def ratio(a, b):
@@ -540,10 +551,10 @@ def summary(rows, peak, peak_n=PEAK_N):
     if si:
         t_ms = 1e3 * si[6]
         goal = 40.0 * N / 100000          # the 40 ms at 1e5, scaled to this N
-        lines.append(f"| smoothing-id-steady cost + gradient (issue 2) | {t_ms:.2f} ms at N = "
+        lines.append(f"| smoothing-id-steady cost + gradient | {t_ms:.2f} ms at N = "
                      f"{N:,} | ≤ 40 ms at N = 1e5 ({goal:.3g} ms here) | {fmt(t_ms <= goal)} |")
         if t_ms > goal:
-            notes.append(f"- issue 2: {t_ms:.2f} ms is {t_ms / goal:.2f}× the goal.")
+            notes.append(f"- steady smoothing pass: {t_ms:.2f} ms is {t_ms / goal:.2f}× the goal.")
     sc = get("statsmodels-score")
     r1 = ratio(si, sc)
     tag = "(score extrapolated)" if sc and sc[10] else ""
@@ -585,6 +596,22 @@ def summary(rows, peak, peak_n=PEAK_N):
     if ex:
         lines.append(f"| smoothing-id exact (time-varying) for reference | {ex[6]:.3f} s, "
                      f"{100 * ex[9]:.1f} % of peak | — | — |")
+    for impl, base, limit, what in (   # maximum likelihood at its best beside the smoother
+            ("filter-error-ml-adjoint", si, 2.5, "adjoint ML, steady / steady smoothing pass"),
+            ("filter-error-ml-adjoint-exact", ex, 2.0,
+             "adjoint ML, exact / exact smoothing pass"),
+            ("smoothing-ml-steady", si, 1.5, "smoothing-ml, steady / steady smoothing pass"),
+            ("smoothing-ml", ex, 2.0, "smoothing-ml, exact / exact smoothing pass")):
+        r = get(impl)
+        if r and base:
+            x = r[6] / base[6]
+            lines.append(f"| {what} | {x:.2f}× | ≤ {limit}× | {fmt(x <= limit)} |")
+            if x > limit:
+                notes.append(f"- {what}: {x:.2f}× is over the {limit}× goal.")
+    ml, adj = get("filter-error-ml"), get("filter-error-ml-adjoint")
+    if ml and adj:
+        lines.append(f"| sensitivity ML / adjoint ML (the paper's baseline vs ML at its best) | "
+                     f"{ml[6] / adj[6]:.0f}× | — | — |")
     lines += ["", "## Why the numbers are what they are", "",
               "- The steady-state smoother runs two true recursions (backward y ← F y + d, "
               "forward x̂ ← A_s x̂ + g): one 12×12 product per sample each, latency-bound "
@@ -605,7 +632,8 @@ def summary(rows, peak, peak_n=PEAK_N):
     return "\n".join(lines) + "\n"
 
 def scaling(ps=(2, 5, 10, 20, 40, 58), N=1000, Ns=(250, 1000, 4000), p_for_N=20,
-            methods=("smoothing-id", "filter-error-ml", "augmented-smoother"), repeats=3):
+            methods=("smoothing-id", "filter-error-ml", "filter-error-ml/adjoint",
+                     "smoothing-ml", "augmented-smoother"), repeats=3):
     """scaling.csv rows: CPU per gradient vs p (at N) and vs N (at p_for_N)."""
     insts = {}
     for m in methods:
@@ -629,5 +657,7 @@ def _speed_options(method):
     """Each method in the configuration its users would time: ML with the steady-state
     filter and analytic sensitivities (the paper's §III set-up), SI with the steady-state
     smoother (gains frozen once converged: the exact result to 1e-13)."""
-    return {"filter-error-ml": {"steady_state": "true"},
+    return {"filter-error-ml": {"steady_state": "true", "gradient": "sensitivity"},
+            "filter-error-ml/adjoint": {"steady_state": "true", "gradient": "adjoint"},
+            "smoothing-ml": {"steady_state": "true"},
             "smoothing-id": {"steady_state": "true"}}.get(method, {})

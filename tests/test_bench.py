@@ -15,7 +15,7 @@ from idbench.perf import bo105_model, long_record, time_evaluations
 from idbench.problem import Problem
 from idbench.simulate import find_scenario
 
-ML_STEADY = {"steady_state": "true"}
+ML_STEADY = {"steady_state": "true", "gradient": "sensitivity"}   # the paper's ML
 
 
 def scalar_problem():
@@ -36,6 +36,9 @@ def test_exact_pass_counts(case):
     for name, opts, expected in [
             ("smoothing-id", {}, {"smoother": 1}),
             ("filter-error-ml", ML_STEADY, {"filter": 1, "sensitivity": p}),
+            ("filter-error-ml", {"steady_state": "true", "gradient": "adjoint"},
+             {"filter": 1, "adjoint": 1}),
+            ("smoothing-ml", {"steady_state": "true"}, {"smoother": 1}),
             ("augmented-smoother", {}, {"augmented_smoother": 1})]:
         method = get_method(name)
         problem = Problem(model, data)
@@ -100,19 +103,22 @@ def test_bench_quick_writes_contract_files(tmp_path):
     assert {"theta_a", "theta_h", "grad_a", "grad_h"} <= set(head)
     with open(tmp_path / "runs.csv") as fh:
         runs = list(csv.DictReader(fh))
-    assert len(runs) == 2 * 2 * 5  # seeds × variants × methods (smoothing-id twice: BFGS, Newton)
+    # seeds × variants × methods (smoothing-id as BFGS and Newton, filter-error-ml with
+    # sensitivities and with its adjoint gradient)
+    assert len(runs) == 2 * 2 * 6
     passes = {r["method"]: int(r["gradient_passes"]) for r in runs}
     # the measured cost of the first cost-and-gradient evaluation (augmented smoother with
     # the smoothed start: 3 per maneuver)
     # Newton: the first evaluation is the trial's smoothing pass + the tangent pass's own
     assert passes == {"smoothing-id": 1, "filter-error-ml": 3, "augmented-smoother": 3,
-                      "smoothing-ml": 1, "smoothing-id/newton": 2}
+                      "smoothing-ml": 1, "smoothing-id/newton": 2,
+                      "filter-error-ml/adjoint": 2}
     with open(tmp_path / "table1.csv") as fh:
         t1 = list(csv.DictReader(fh))
     paper = [r for r in t1 if r["method"] in ("smoothing-id", "filter-error-ml",
                                               "augmented-smoother")]   # the paper's three
     assert len(paper) == 12 and all(float(r["paper_crb"]) > 0 for r in paper)
-    assert len(t1) == 20 and all(r["paper_crb"] == "" for r in t1 if r not in paper)
+    assert len(t1) == 24 and all(r["paper_crb"] == "" for r in t1 if r not in paper)
     report = (tmp_path / "REPORT.md").read_text()
     assert "Table 1" in report and "CPU ratios" in report
     assert (tmp_path / "fig1_gradients.png").stat().st_size > 10000

@@ -26,6 +26,9 @@ MODULE = filter_ml          # the engine of the method: filter passes and sensit
 
 
 def options(**kw):
+    """Parsed options; this file tests the paper's sensitivity method unless a test asks for
+    gradient=adjoint."""
+    kw.setdefault("gradient", "sensitivity")
     return METHOD.parse_options({k: str(v).lower() for k, v in kw.items()})
 
 
@@ -433,10 +436,31 @@ def test_identify_end_to_end(scalar_files, tmp_path, capsys, steady, sens, innco
                  "--method", "filter-error-ml", "--option", f"steady_state={str(steady).lower()}",
                  "--option", f"sensitivity={sens}", "--option", f"innovation_covariance={inncov}",
                  "--option", f"estimate_initial_state={str(x0).lower()}",
-                 "--output", str(target)])
+                 "--option", "gradient=sensitivity", "--output", str(target)])
     assert code == 0, capsys.readouterr().err
     doc = json.loads(target.read_text())
     assert doc["method"] == "filter-error-ml" and doc["converged"] is True
     assert set(doc["parameters"]) == {"a", "h"}
     assert all(0 < v["crb"] < 1 for v in doc["parameters"].values())
     assert doc["passes"]["sensitivity"] == (2 + x0) * (doc["iterations"] + 1)
+
+
+@pytest.mark.parametrize("scenario, variant, extra", [
+    ("scalar-doublet", "correct-q", {"steady_state": "true"}),
+    ("scalar-doublet", "correct-q", {}),                               # exact time varying
+    ("scalar-multi", "x0-unknown", {"steady_state": "true", "estimate_initial_state": "true"}),
+])
+def test_adjoint_gradient_reaches_the_sensitivity_optimum(scenario, variant, extra):
+    """gradient=adjoint (quasi-Newton on the reverse-mode gradient) and the paper's
+    sensitivity Gauss–Newton maximize the same likelihood: the same θ̂ to well under the
+    optimality tolerance (1e-3 CRB each), the same eq. 14 CRBs."""
+    sc = find_scenario(scenario)
+    model, data = sc.model(variant), sc.simulate(2)
+    res = {g: METHOD.fit(Problem(model, data), options(gradient=g, **extra))
+           for g in ("adjoint", "sensitivity")}
+    a, s = res["adjoint"], res["sensitivity"]
+    assert a.converged and s.converged, (a.message, s.message)
+    assert np.all(np.abs(a.estimates - s.estimates) / s.crb < 2e-3)
+    np.testing.assert_allclose(a.crb, s.crb, rtol=1e-3)
+    assert a.passes["adjoint"] == a.passes["filter"] and "sensitivity" not in a.passes
+    assert a.options["gradient"] == "adjoint" and s.options["gradient"] == "sensitivity"

@@ -72,4 +72,4 @@ def test_a_three_seed_bench_runs_outside_the_source_tree(installed):
     runs = (work / "res" / "runs.csv").read_text().splitlines()
     assert runs[0].startswith("scenario,variant,method,seed")
     seeds = {line.split(",")[3] for line in runs[1:]}
-    assert len(seeds) == 3 and len(runs) - 1 == 3 * 2 * 5    # seeds × variants × methods
+    assert len(seeds) == 3 and len(runs) - 1 == 3 * 2 * 6    # seeds × variants × methods

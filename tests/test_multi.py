@@ -15,7 +15,7 @@ def test_smoother_recovers_each_maneuvers_initial_state_without_parameters():
     si, ml = get_method("smoothing-id"), get_method("filter-error-ml")
     r_si = si.fit(Problem(model, data), si.parse_options({"crb": "hessian"}))
     r_ml = ml.fit(Problem(model, data), ml.parse_options(
-        {"estimate_initial_state": "true", "steady_state": "true"}))
+        {"estimate_initial_state": "true", "steady_state": "true", "gradient": "sensitivity"}))
     assert r_si.converged and r_ml.converged
     assert r_si.estimates.size == 2  # θ only: the x0 come with the smoothing pass
     # Newton (the default): per maneuver one smoothing pass and one tangent pass

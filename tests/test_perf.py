@@ -129,8 +129,9 @@ def test_bench_perf_quick_writes_all_columns(tmp_path, monkeypatch):
     got = {(r["implementation"], r["n"]) for r in rows}
     assert got == {(i, n) for i in perf.IMPLEMENTATIONS for n in ("1", "12")}
     for r in rows:
-        assert float(r["seconds"]) > 0 and float(r["flops"]) > 0
-        assert 0 < float(r["fraction_of_peak"]) < 1
+        assert float(r["seconds"]) > 0
+        if r["flops"]:          # the adjoint and likelihood rows have no flop model
+            assert float(r["flops"]) > 0 and 0 < float(r["fraction_of_peak"]) < 1
     steady = [r for r in rows if r["implementation"] == "smoothing-id-steady" and r["n"] == "12"]
     assert float(steady[0]["peak_mb"]) > 0
     assert (tmp_path / "perf.png").stat().st_size > 0

@@ -149,5 +149,15 @@ def test_filter_error_ml_with_perturbation_sensitivities_estimates_noise_paramet
     fe = fit("filter-error-ml", model, data, sensitivity="perturbation")
     assert np.all(np.abs(ml.estimates - fe.estimates) / ml.crb < 0.05)
     with pytest.raises(InputError) as exc:      # analytic sensitivities hold Q, R fixed
-        fit("filter-error-ml", model, data, steady_state="true")
+        fit("filter-error-ml", model, data, steady_state="true", gradient="sensitivity")
     assert exc.value.field == "parameters.q" and "perturbation" in exc.value.message
+
+
+def test_filter_error_ml_adjoint_estimates_noise_parameters():
+    """The adjoint gradient differentiates through Q and R: the same optimum as smoothing-ml."""
+    model = model_from_dict(scalar_noise_doc(400))
+    data = noise_data(model, 400, 3)
+    ml = fit("smoothing-ml", model, data)
+    adj = fit("filter-error-ml", model, data, gradient="adjoint")
+    assert adj.converged, adj.message
+    assert np.all(np.abs(ml.estimates - adj.estimates) / ml.crb < 0.01)

@@ -149,10 +149,11 @@ inputs = {{ d_{c} = {{ design = "doublet", amplitude = 4.0, width = 20, start = 
 # (the paper's 11 % comparison) and estimates them (48 more parameters) in x0-estimated;
 # smoothing-id estimates them through the smoother in both. smoothing-id is the paper's
 # BFGS (from the inverse Hessian at the start: 58 parameters), smoothing-id/newton the
-# Newton variant (exact Hessian from the tangent pass); filter-error-ml and the Newton
-# variant stop when the remaining Newton step is below 1e-3 CRB (stop = "optimal").
+# Newton variant (exact Hessian from the tangent pass); filter-error-ml is the paper's ML
+# (sensitivities), filter-error-ml/adjoint ML with its adjoint gradient; all but the paper's
+# BFGS stop when the remaining Newton step is below 1e-3 CRB (stop = "optimal").
 [bench]
-methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton"]
+methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton", "filter-error-ml/adjoint"]
 repeats = 2
 seeds = 5
 validation_outputs = ["p_m", "q_m"]
@@ -171,10 +172,14 @@ optimizer = "newton"
 stop = "optimal"
 max_iter = 50
 
-[bench.options.filter-error-ml]
+[bench.options.filter-error-ml]       # the paper's ML: sensitivity passes, Gauss–Newton
 steady_state = true
+gradient = "sensitivity"
 stop = "optimal"
 max_iter = 50
+
+[bench.options."filter-error-ml/adjoint"]   # ML at its best: adjoint gradient, quasi-Newton
+gradient = "adjoint"
 
 [variants.x0-fixed]
 

@@ -1,4 +1,5 @@
-"""Filter-error maximum likelihood (the paper's §III standard of comparison; MATH §3).
+"""Filter-error maximum likelihood (the paper's §III standard of comparison;
+docs/methods.md §3).
 
 Cost of maneuver j, innovations ν_k of a Kalman filter in predictor form:
 
@@ -13,15 +14,20 @@ Cost of maneuver j, innovations ν_k of a Kalman filter in predictor form:
 
 Total J_T = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j J_j.
 
-Gradients, one pass through the data per parameter and maneuver (``sensitivity``; default
-analytic for the steady filter, perturbation for the time-varying one):
+Gradient (``gradient``):
 
-* analytic, steady: the sensitivity filter of MATH §3, ∂P from the discrete Lyapunov
-  equation, ∂K and ∂R̄ exactly; analytic, time varying: ∂P_k propagated beside P_k (the
-  exact derivative of the Riccati recursion, see idbench.filtering.tv_sensitivity);
-* perturbation (Milne): one filter run at θ + δe_i per parameter, δ = 1e-7·max(1, |θ_i|),
-  FORWARD differences of the innovations and of their covariances, ∂ν ≈ (ν(θ+δe_i) − ν)/δ
-  (first-order accurate; p + 1 filter passes per gradient, like the analytic variant).
+* ``adjoint`` (default with innovation_covariance=riccati): reverse mode of the filter —
+  one forward Kalman pass storing what the backward sweep needs, one backward sweep giving
+  ∂J/∂(Φ, Γu, Γw, H, D, Q, R, x̄_0, P_0), then the same pull-back to θ as smoothing-id
+  (idbench/adjoint.py; steady state: the DARE's adjoint is one Lyapunov equation). Driver:
+  the shared quasi-Newton from H_0 = the inverse eq. 14 information at the start, which
+  also judges the answer and gives the CRB (p sensitivity passes each time, counted as
+  ``*_hessian``). ML at its best.
+* ``sensitivity`` (the paper's §III, MMLE3): one pass per parameter and maneuver
+  (``sensitivity``: analytic for the steady filter by default — the sensitivity filter,
+  ∂P from a discrete Lyapunov equation; the exact derivative of the Riccati recursion for
+  the time-varying one — or perturbation, one filter run at θ + δe_i per parameter,
+  forward differences, δ = 1e-7·max(1, |θ_i|)), Gauss–Newton with the eq. 14 information.
 
 With known Q, R (``innovation_covariance=riccati``) the gradient is exact:
 Σ νᵀR̄⁻¹∂ν − ½Σ νᵀR̄⁻¹∂R̄R̄⁻¹ν + ½Σ tr(R̄⁻¹∂R̄) (R̄ → Σ_k for the time-varying filter).
@@ -33,12 +39,9 @@ cost is then the concentrated likelihood J(θ, R̄(θ)); by the envelope theorem
 gradient is exactly eq. 12 when every measured sample is complete (with partially
 measured samples R̄ is not the exact minimizer and eq. 12 is an approximation).
 
-Step (modified Newton–Raphson / Gauss–Newton): θ ← θ − M⁻¹∇J with the information matrix of
-eq. 14, M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with known noise, + Θ⁻¹), the
-step halved while the cost does not fall (a point where the filter cannot be computed counts
-as a rise); stop by idbench.optimize.converged_by (the paper's four digits when ``tol`` is
-None, with the Gauss–Newton predicted decrease ½∇JᵀM⁻¹∇J as guard). CRB = sqrt(diag(M⁻¹))
-at the final θ (Cholesky; inf where M is singular).
+Step with sensitivities (Gauss–Newton): θ ← θ − M⁻¹∇J with the information of eq. 14,
+M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with known noise, + Θ⁻¹), halved while
+the cost does not fall. CRB = sqrt(diag(M⁻¹)) at the answer.
 
 ``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (the filter
 starts from it with P_0 = 0; a proper model P_0 adds ½(x_0−x̄_0)ᵀP_0⁻¹(x_0−x̄_0)); maneuver
@@ -58,6 +61,7 @@ import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench import filtering as flt
+from idbench.adjoint import KEYS, steady_cost_gradient, tv_cost_gradient
 from idbench.errors import InputError
 from idbench.filter_ml import FAILURES, Setup, filter_pass, sensitivities, settings
 from idbench.method import Method, Option
@@ -71,9 +75,20 @@ class FilterErrorObjective(Objective):
 
     def __init__(self, problem, options):
         st = settings(options)
-        options = dict(options, sensitivity="analytic" if st.analytic else "perturbation")
+        adjoint = (options.get("gradient") or ("sensitivity" if st.estimated else "adjoint")
+                   ) == "adjoint"
+        if adjoint and st.estimated:
+            raise InputError("option", "gradient", "the adjoint gradient is for "
+                             "innovation_covariance=riccati; use gradient=sensitivity")
+        options = dict(options, sensitivity="analytic" if st.analytic else "perturbation",
+                       gradient="adjoint" if adjoint else "sensitivity")
         super().__init__(problem, options)
-        if st.analytic:   # the analytic sensitivity filters hold Q and R fixed
+        if adjoint:       # quasi-Newton on the adjoint gradient; eq. 14 judges the answer
+            self.driver, self.curvature = "quasi-newton", "none"
+            self.has_hessian = not problem.model.noise_parameters
+            self.hessian_label = "information matrix (paper eq. 14)"
+            self.initial_hessian = "differences"   # H_0 = the inverse information at the start
+        elif st.analytic:   # the analytic sensitivity filters hold Q and R fixed
             refuse_noise_parameters(problem, "filter-error-ml with analytic sensitivities",
                                     "use sensitivity=perturbation, or smoothing-ml")
         self.setup = Setup(problem, st)
@@ -108,6 +123,8 @@ class FilterErrorObjective(Objective):
                               if self.extra_names else [np.zeros(0)])
 
     def trial(self, x):
+        if self.driver == "quasi-newton":
+            return self.evaluate(x)
         try:
             nom = filter_pass(self.problem, self.setup, x)
         except FAILURES as exc:
@@ -115,6 +132,8 @@ class FilterErrorObjective(Objective):
         return Point(nom.phi, nom.cost, data=nom)
 
     def evaluate(self, x, curvature=True):
+        if self.driver == "quasi-newton":
+            return self.adjoint_point(np.asarray(x.x if isinstance(x, Point) else x, float))
         point = x if isinstance(x, Point) else self.trial(x)
         try:
             g, M = sensitivities(self.problem, self.setup, point.data, want_info=curvature)
@@ -122,14 +141,54 @@ class FilterErrorObjective(Objective):
             raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
         return Point(point.x, point.cost, g, M, data=point.data)
 
+    def adjoint_point(self, x):
+        """J_T and its gradient by the adjoint of every maneuver's filter (module doc)."""
+        pr, su, p = self.problem, self.setup, self.p
+        theta = x[:p]
+        try:
+            system = pr.model.system(theta)
+            J, g = pr.prior_term(theta)
+            total, gx0 = None, []
+            for man, alpha, x0 in zip(su.mans, su.alphas, su.x0s(x)):
+                if su.st.steady:
+                    Jj, G = steady_cost_gradient(system, man, x0, pr.workspace)
+                else:
+                    Jj, G = tv_cost_gradient(system, man, x0, su.P0, pr.workspace)
+                pr.passes["filter"] += 1
+                pr.passes["adjoint"] += 1
+                J += alpha * Jj
+                total = ({k: alpha * G[k] for k in KEYS} if total is None else
+                         {k: total[k] + alpha * G[k] for k in KEYS})
+                gx0.append(alpha * G["x0bar"])
+                if su.x0_prior is not None:     # ½(x_0 − x̄_0)ᵀP_0⁻¹(x_0 − x̄_0)
+                    d = x0 - su.x0bar
+                    J += 0.5 * alpha * float(d @ su.x0_prior @ d)
+                    gx0[-1] = gx0[-1] + alpha * su.x0_prior @ d
+            g = g + pr.model.pull_back(theta, total)
+        except FAILURES as exc:
+            raise ObjectiveError(f"filter cannot be computed: {exc}") from None
+        if su.st.x0_est:
+            g = np.concatenate([g] + gx0)
+        if not (np.isfinite(J) and np.all(np.isfinite(g))):
+            raise ObjectiveError("cost or gradient not finite")
+        return Point(x, float(J), g)
+
+    def hessian(self, x):
+        """The eq. 14 information at x (the sensitivity passes, once)."""
+        try:
+            nom = filter_pass(self.problem, self.setup, x)
+            return sensitivities(self.problem, self.setup, nom)[1]
+        except FAILURES as exc:
+            raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
+
     def initial_states(self, point):
         return tuple(np.array(x, dtype=float) for x in self.setup.x0s(point.x))
 
 
 class FilterErrorML(Method):
     name = "filter-error-ml"
-    summary = ("filter-error maximum likelihood: Kalman filter + one sensitivity pass per "
-               "parameter; Gauss–Newton (paper §III)")
+    summary = ("filter-error maximum likelihood (paper §III): Kalman filter; adjoint gradient "
+               "with quasi-Newton, or one sensitivity pass per parameter with Gauss–Newton")
     driver = "gauss-newton"
     options = {
         "steady_state": Option(bool, False, "steady-state filter (DARE) instead of the exact "
@@ -144,6 +203,11 @@ class FilterErrorML(Method):
                                         ("riccati", "estimated")),
         "estimate_initial_state": Option(bool, False, "each maneuver's x0 as n extra "
                                          "parameters"),
+        "gradient": Option(str, None, "adjoint (reverse mode of the filter: all gradients "
+                           "for about two filter passes; quasi-Newton) or sensitivity (the "
+                           "paper's: one pass per parameter; Gauss–Newton); default adjoint, "
+                           "sensitivity with innovation_covariance=estimated",
+                           ("adjoint", "sensitivity")),
     }
 
     def objective(self, problem, options):

@@ -9,9 +9,10 @@ smoother's own information matrix AᵀA, which the backward information filter f
     ln|AᵀA| = Σ_{k=1}^{N−1} ln|C_k| + ln|S_{0|0} + P_0⁻¹|,   C_k = Q⁻¹ + ΓwᵀS_{k|k}Γw,
 
 per maneuver (a diffuse P_0 gives the diffuse likelihood), J_T = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) +
-Σ_j α_j NLL_j, reported without the constant ½ m ln 2π (as filter-error-ml reports it). Its gradient for all parameters: J*'s envelope gradient (paper eq. 7) plus
-the adjoint of the backward Riccati recursion of S_{k|k} and its pivots (one reverse sweep
-over n×n matrices; in steady state one adjoint Lyapunov equation), pulled back to θ
+Σ_j α_j NLL_j, reported without the constant ½ m ln 2π (as filter-error-ml reports it).
+Its gradient for all parameters: J*'s envelope gradient (paper eq. 7) plus the adjoint
+of the backward Riccati recursion of S_{k|k} and its pivots (one reverse sweep over n×n
+matrices; in steady state one adjoint Lyapunov equation), pulled back to θ
 through the same matrix derivatives (idbench.likelihood). Noise covariances may hold
 parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exact too.
 
