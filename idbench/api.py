@@ -78,25 +78,87 @@ def _option_text(value: Any) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
+def _finite_cost(meth, model, dataset, options):
+    """Whether the method's cost at the start values is finite on ``dataset``."""
+    import numpy as np
+
+    from .problem import Problem
+    try:
+        with np.errstate(all="ignore"):
+            J, _ = meth.evaluate(Problem(model, dataset), model.theta0, options)
+        return bool(np.isfinite(J))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return False
+
+
+def start_failure(meth, model, dataset, options, sources=None):
+    """The InputError for a cost that is not finite at the start values, blamed where it
+    belongs: on a data file whose values overflow the cost (the same record scaled to
+    |values| ≤ 1 gives a finite cost) — naming its largest value —, else on the model's
+    parameters. None when the cost at the start is finite."""
+    import numpy as np
+
+    from .data import Dataset, Maneuver
+    if _finite_cost(meth, model, dataset, options):
+        return None
+    names = list(sources) if sources else [m.name for m in dataset.maneuvers]
+    for j, man in enumerate(dataset.maneuvers):
+        if _finite_cost(meth, model, Dataset.of([man]), options):
+            continue
+        zs = np.abs(np.where(man.mask, man.z, 0.0))
+        us = np.abs(man.u)
+        scale = max(float(np.max(us, initial=0.0)), float(np.max(zs, initial=0.0)))
+        if not np.isfinite(scale) or scale <= 1.0:
+            continue
+        small = Maneuver(man.u / scale, man.z / scale, man.mask, man.name, t0=man.t0)
+        if not _finite_cost(meth, model, Dataset.of([small]), options):
+            continue
+        if us.size and us.max() >= zs.max():
+            k, i = np.unravel_index(int(np.argmax(us)), us.shape)
+            column, value = model.inputs[i], man.u[k, i]
+        else:
+            k, i = np.unravel_index(int(np.argmax(zs)), zs.shape)
+            column, value = model.outputs[i], man.z[k, i]
+        return InputError(names[j] if j < len(names) else man.name, column,
+                          f"the cost overflows at the start values on this record's values "
+                          f"(largest {value:.6g}, row {int(k) + 2}): rescale the data (units)")
+    return InputError(model.source, "parameters", "the cost is not finite at the start "
+                      "values (unstable or unobservable model?)")
+
+
 def run_method(model: Model, dataset: Dataset, method: str,
-               pairs: Sequence[str] | dict) -> FitResult:
+               pairs: Sequence[str] | dict, sources: Sequence[str] | None = None
+               ) -> FitResult:
     """The fit ``identify`` (both the command and the function) makes: the method's options
     parsed from "KEY=VALUE" strings (or a dict of strings), the method run and timed
-    (process CPU seconds), model and data attached to the result."""
+    (process CPU seconds), model and data attached to the result. A cost that is not
+    finite at the start values is an input error (:func:`start_failure`; ``sources``
+    name the data files in its message)."""
     import numpy as np
 
     from .method import get_method
     from .problem import Problem
     meth = get_method(method)
     options = meth.parse_options(pairs)
+    from .timing import compile_clock
     problem = Problem(model, dataset)
-    start = time.process_time()
-    result = meth.fit(problem, options)
-    cpu = time.process_time() - start
+    with compile_clock() as clock:     # compilation is reported apart, not as the fit's CPU
+        start = time.process_time()
+        try:
+            result = meth.fit(problem, options)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            # a method that fails outright where the cost at the start is not finite
+            failure = start_failure(meth, model, dataset, options, sources)
+            if failure is not None:
+                raise failure from None
+            raise
+        cpu = time.process_time() - start
     if not np.isfinite(result.cost) and result.iterations == 0:
-        raise InputError(model.source, "parameters", "the cost is not finite at the start "
-                         "values (unstable or unobservable model?)")
-    return result.attach(model, dataset, cpu)
+        raise start_failure(meth, model, dataset, options, sources) or InputError(
+            model.source, "parameters", "the cost is not finite at the start values "
+            "(unstable or unobservable model?)")
+    return result.attach(model, dataset, max(cpu - clock.seconds, 0.0), clock.seconds,
+                         clock.compiled)
 
 
 def identify(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
@@ -113,5 +175,9 @@ def identify(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
         model = load_model(model)
     dataset = load_data(model, data, weights)
     pairs = {k: _option_text(v) for k, v in options.items() if v is not None}
-    return run_method(model, dataset, method, pairs)
+    items = [data] if isinstance(data, (str, os.PathLike)) else \
+        list(data) if isinstance(data, (list, tuple)) else []
+    sources = [str(it) if isinstance(it, (str, os.PathLike)) else m.name
+               for it, m in zip(items, dataset.maneuvers)] if items else None
+    return run_method(model, dataset, method, pairs, sources)
 

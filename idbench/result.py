@@ -52,6 +52,8 @@ class FitResult:
     model: object = field(default=None, compare=False, repr=False)
     dataset: object = field(default=None, compare=False, repr=False)
     cpu_seconds: float = math.nan
+    compile_seconds: float = math.nan   # apart from cpu_seconds: numba compiling / loading
+    compiled_kernels: int = 0           # kernels compiled from scratch (not from the cache)
 
     def __post_init__(self):
         if self.converged and not np.all(np.isfinite(self.estimates)):
@@ -63,13 +65,16 @@ class FitResult:
             object.__setattr__(self, "message", "no minimum: parameters run away ("
                                + ", ".join(away) + "); " + self.message)
 
-    def attach(self, model=None, dataset=None, cpu_seconds=math.nan):
+    def attach(self, model=None, dataset=None, cpu_seconds=math.nan, compile_seconds=math.nan,
+               compiled=0):
         """A copy with the model, the data and the CPU seconds of the fit attached (what
         :func:`idbench.identify` returns); the estimates and messages are not re-checked."""
         out = copy.copy(self)
         object.__setattr__(out, "model", model)
         object.__setattr__(out, "dataset", dataset)
         object.__setattr__(out, "cpu_seconds", float(cpu_seconds))
+        object.__setattr__(out, "compile_seconds", float(compile_seconds))
+        object.__setattr__(out, "compiled_kernels", int(compiled))
         return out
 
     def to_json(self):
@@ -104,6 +109,9 @@ class FitResult:
                 out["data"] = data_json(self.model, self.dataset)
         if math.isfinite(self.cpu_seconds):
             out["cpu_seconds"] = self.cpu_seconds
+        if math.isfinite(self.compile_seconds):   # numba compiling or loading its cache
+            out["compile_seconds"] = self.compile_seconds
+            out["compiled_kernels"] = self.compiled_kernels
         return out
 
     # -- statistics of the estimates ---------------------------------------------------

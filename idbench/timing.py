@@ -16,6 +16,8 @@ Used by the benchmark campaigns (:mod:`idbench.harness`) and the speed studies
 """
 from __future__ import annotations
 
+import contextlib
+
 import statistics
 import time
 import warnings
@@ -32,6 +34,44 @@ def one_thread():
     with threadpool_limits(limits=1), np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         yield
+
+
+class CompileClock:
+    """What numba did inside a ``with compile_clock()`` block: ``seconds``, the process CPU
+    seconds spent holding its compiler lock (compiling, or loading a kernel from the on-disk
+    cache), and ``compiled``, the number of kernels compiled from scratch (cache misses)."""
+
+    def __init__(self):
+        self.seconds, self.compiled, self._depth, self._t0 = 0.0, 0, 0, 0.0
+
+
+@contextlib.contextmanager
+def compile_clock():
+    """Measure compilation apart (numba's compiler-lock and compile events), so that the CPU
+    seconds a user sees can leave it out."""
+    from numba.core import event
+    clock = CompileClock()
+
+    class Lock(event.Listener):        # nested lock events count once (outermost)
+        def on_start(self, ev):
+            if clock._depth == 0:
+                clock._t0 = time.process_time()
+            clock._depth += 1
+
+        def on_end(self, ev):
+            clock._depth -= 1
+            if clock._depth == 0:
+                clock.seconds += time.process_time() - clock._t0
+
+    class Count(event.Listener):
+        def on_start(self, ev):
+            clock.compiled += 1
+
+        def on_end(self, ev):
+            pass
+    with event.install_listener("numba:compiler_lock", Lock()), \
+            event.install_listener("numba:compile", Count()):
+        yield clock
 
 
 def _args(args):

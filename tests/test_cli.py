@@ -266,6 +266,17 @@ def test_save_model_errors_write_nothing(capsys, tmp_path):
     assert code == 2 and not (tmp_path / "fitted.toml").exists()
 
 
+def _same_csv(a, b):
+    """The same columns and numbers (the time column t_k = k·dt to 1e-12: simulate writes
+    it exactly, the committed example files have it rounded to 6 digits)."""
+    import csv
+    rows = [list(csv.reader(open(p))) for p in (a, b)]
+    assert rows[0][0] == rows[1][0] and len(rows[0]) == len(rows[1])
+    for ra, rb in zip(rows[0][1:], rows[1][1:]):
+        assert float(ra[0]) == pytest.approx(float(rb[0]), abs=1e-12)
+        assert ra[1:] == rb[1:]
+
+
 def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
     """identify a scenario file with --save-model; simulate the fitted file (its
     [simulation] and true values kept: the same data); identify the written model.toml:
@@ -287,7 +298,7 @@ def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
     assert doc["delay"] == {"u": 3} and doc["data"]["offsets"] == {"pos_m": "c1", "vel_m": "c2"}
     code, _, err = run(capsys, "simulate", fitted, "--output", tmp_path / "sim")
     assert code == 0, err
-    assert (tmp_path / "sim" / "id_3211.csv").read_text() == data.read_text()
+    _same_csv(tmp_path / "sim" / "id_3211.csv", data)
     assert "[fit]" not in (tmp_path / "sim" / "model.toml").read_text()
     code, out, err = run(capsys, "identify", tmp_path / "sim" / "model.toml",
                          tmp_path / "sim" / "id_3211.csv", *opts)
@@ -302,3 +313,18 @@ def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
     code, out, err = run(capsys, "validate", fitted, fit, NOISE_DELAY / "data" / "val_sweep.csv")
     assert code == 0, err
     assert json.loads(out)["maneuvers"][0]["white"] is True
+
+
+def test_a_second_run_compiles_nothing_and_compilation_is_reported_apart():
+    """numba kernels are cached on disk: the second `identify` of the same method compiles
+    no kernel; the time numba spends (loading its cache) is compile_seconds, not
+    cpu_seconds."""
+    import subprocess
+    import sys
+    argv = [sys.executable, "-m", "idbench.cli", "identify", str(EXAMPLE / "model.toml"),
+            str(EXAMPLE / "doublet.csv")]
+    runs = [json.loads(subprocess.run(argv, capture_output=True, text=True, check=True,
+                                      timeout=600).stdout) for _ in range(2)]
+    assert runs[1]["compiled_kernels"] == 0
+    for out in runs:
+        assert out["compile_seconds"] >= 0.0 and out["cpu_seconds"] >= 0.0
