@@ -8,8 +8,97 @@ sample) are precomputed, so the kernels see per-pattern information matrices
 
 where s selects the outputs present in pattern p. Missing cells of z hold 0.
 """
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
+
+
+# -- the smoothing kernels' arguments, grouped by role (numba takes NamedTuples of arrays and
+# scalars; each kernel unpacks them on its first lines) ------------------------------------
+
+
+class Dynamics(NamedTuple):
+    """The state equation x_{k+1} = Φx_k + Γu u_k + Γw w_k and Q⁻¹. ``Phi`` is (n, n), or
+    for the time-varying kernels (1, n, n) / (N−1, n, n) with Φ(k)."""
+    Phi: np.ndarray
+    Gamma_u: np.ndarray
+    Gamma_w: np.ndarray
+    Qinv: np.ndarray
+
+
+class Information(NamedTuple):
+    """The measurements in information form, per pattern (module docstring): W_p, L_p, the
+    feed-through D, the pattern of each sample (< 0: nothing measured) and ``full``, the
+    index of the all-outputs pattern (−2: none)."""
+    W: np.ndarray
+    L: np.ndarray
+    D: np.ndarray
+    pat: np.ndarray
+    full: int
+
+
+class Measurement(NamedTuple):
+    """The measurement equation for the forward kernels: H (or a stack H(k)), D, R̃_p, the
+    pattern of each sample, and how :func:`forward_states` weighs residuals (``rmode``, one
+    of WEIGHT_*; ``rdiag`` the diagonal of R̃_0 for WEIGHT_DIAGONAL)."""
+    H: np.ndarray
+    D: np.ndarray
+    Rt: np.ndarray
+    pat: np.ndarray
+    rdiag: np.ndarray
+    rmode: int
+
+
+class Record(NamedTuple):
+    """The maneuver: inputs u (N, nu) and measurements z (N, m), missing cells 0."""
+    u: np.ndarray
+    z: np.ndarray
+
+
+class Gains(NamedTuple):
+    """The backward pass's gains (filled by the backward kernels, read by the forward ones):
+    K_B(k) = KB[slot[k]] (KBc where slot[k] = −1), w_B, the frozen w_B map K_w = Kwc."""
+    KB: np.ndarray
+    wB: np.ndarray
+    slot: np.ndarray
+    KBc: np.ndarray
+    Kwc: np.ndarray
+
+
+class Rows(NamedTuple):
+    """What :func:`backward_filter` leaves per sample: Y[k] = y_{k|k}, srow[k] (−1: S∞,
+    ≥ 0: index of a stored S_{k|k} in Sck, −2: neither) and S0 = S_{0|0}."""
+    Y: np.ndarray
+    srow: np.ndarray
+    Sck: np.ndarray
+    S0: np.ndarray
+
+
+class FrozenMaps(NamedTuple):
+    """The frozen recursion's constants filled by :func:`backward_filter`: S∞, Fᵀ, F S∞ Γu."""
+    Sinf: np.ndarray
+    FT: np.ndarray
+    FSGu: np.ndarray
+
+
+class ChunkMaps(NamedTuple):
+    """:func:`forward_states`' chunk-product maps A_sᵀ, ``UT``, ``MT``, ``XT`` and whether
+    any sample froze."""
+    AsT: np.ndarray
+    UT: np.ndarray
+    MT: np.ndarray
+    XT: np.ndarray
+    frozen: bool
+
+
+class Trajectory(NamedTuple):
+    """The forward kernels' outputs: x̂ (N, n), ŵ (N−1, q), λ (N, n), r (N, m)."""
+    x: np.ndarray
+    w: np.ndarray
+    lam: np.ndarray
+    r: np.ndarray
+
 
 # -- small dense helpers (explicit loops; sizes are a few dozen at most) -----------------
 # Also used by idbench/filtering.py and methods/em.py. numba's on-disk cache is keyed on the
@@ -207,8 +296,7 @@ def _frozen_maps(Phi, Gu, Gw, KB, S, F, FSGu):
 
 
 @njit(cache=True)
-def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc,
-                         wB, freeze_tol):
+def backward_information(dyn, info, rec, gains, freeze_tol):
     """Backward information filter of MATH §2 for k = N−1 … 0.
 
     Exact and time varying: C = Q⁻¹ + ΓwᵀS_{k|k}Γw, K_B(k−1) = C⁻¹ΓwᵀS_{k|k},
@@ -221,7 +309,13 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
     or (N−1, n, n) with Φ(k) (the augmented smoother). ``pat[k]`` < 0: nothing measured.
 
     Returns (S_{0|0}, y_{0|0}, exact steps stored); −1 if ``KB`` ran out of room.
+    ``dyn`` :class:`Dynamics`, ``info`` :class:`Information`, ``rec`` :class:`Record`,
+    ``gains`` :class:`Gains` (filled; wB (N−1, q) by step).
     """
+    Phis, Gu, Gw, Qinv = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w, dyn.Qinv
+    W, L, D, pat, full = info.W, info.L, info.D, info.pat, info.full
+    u, z = rec.u, rec.z
+    KB, wB, slot, KBc, Kwc = gains.KB, gains.wB, gains.slot, gains.KBc, gains.Kwc
     N, n, q, m, nu = z.shape[0], Phis.shape[1], Gw.shape[1], z.shape[1], u.shape[1]
     S = np.zeros((n, n))
     y = np.zeros(n)
@@ -351,8 +445,7 @@ def backward_information(Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot,
 
 
 @njit(cache=True)
-def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, slot, KBc, wB, x0,
-                     xs, ws, lam, r):
+def forward_smoother(dyn, meas, rec, gains, x0, out):
     """Forward smoother and multipliers, MATH §2.
 
     ŵ_k = w_B(k) - K_B(k)(Φx̂_k + Γu u_k);  x̂_{k+1} = Φx̂_k + Γu u_k + Γw ŵ_k;
@@ -360,7 +453,14 @@ def forward_smoother(Phis, Gu, Gw, Hs, D, Qinv, Rt, pat, u, z, KB, slot, KBc, wB
     frozen gain KBc where slot[k] = −1; ``Phis``/``Hs`` with one slice are time invariant,
     else Φ(k), H(k).
     Returns ½Σŵᵀ Q⁻¹ŵ + ½Σν̂ᵀR⁻¹ν̂ (the x0 prior term is added by the caller).
+    ``dyn`` :class:`Dynamics`, ``meas`` :class:`Measurement` (rdiag, rmode unused),
+    ``rec`` :class:`Record`, ``gains`` :class:`Gains`, ``out`` :class:`Trajectory` (filled).
     """
+    Phis, Gu, Gw, Qinv = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w, dyn.Qinv
+    Hs, D, Rt, pat = meas.H, meas.D, meas.Rt, meas.pat
+    u, z = rec.u, rec.z
+    KB, slot, KBc, wB = gains.KB, gains.slot, gains.KBc, gains.wB
+    xs, ws, lam, r = out.x, out.w, out.lam, out.r
     N = z.shape[0]
     n = Phis.shape[1]
     q = Gw.shape[1]
@@ -692,8 +792,7 @@ def _add_increment(L, D, p, z, u, k, e, y):
 
 
 @njit(cache=True)
-def backward_filter(Phi, Gu, Gw, Qinv, W, L, D, pat, full, z, u, freeze_tol, every, chunk,
-                    Y, KB, wB, slot, srow, Sck, S0, Sinf, KBc, Kwc, FT, FSGu):
+def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk):
     """Backward information filter of MATH §2, time-invariant matrices, k = N−1 … 0.
 
     Exact steps as :func:`_exact_downdate`, gains in KB[slot[k]], w_B(k) in wB[slot[k]];
@@ -711,8 +810,16 @@ def backward_filter(Phi, Gu, Gw, Qinv, W, L, D, pat, full, z, u, freeze_tol, eve
     ``FT`` receives Fᵀ. S0 ← S_{0|0}.
 
     Returns (exact steps, checkpoints, 1 if any sample froze); first −1 when KB or Sck ran
-    out of room, −2 when C is not positive definite.
+    out of room, −2 when C is not positive definite. ``dyn`` :class:`Dynamics` (Φ (n, n)),
+    ``info`` :class:`Information`, ``rec`` :class:`Record`; filled: ``gains``
+    :class:`Gains` (wB by slot), ``rows`` :class:`Rows`, ``maps`` :class:`FrozenMaps`.
     """
+    Phi, Gu, Gw, Qinv = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w, dyn.Qinv
+    W, L, D, pat, full = info.W, info.L, info.D, info.pat, info.full
+    u, z = rec.u, rec.z
+    KB, wB, slot, KBc, Kwc = gains.KB, gains.wB, gains.slot, gains.KBc, gains.Kwc
+    Y, srow, Sck, S0 = rows.Y, rows.srow, rows.Sck, rows.S0
+    Sinf, FT, FSGu = maps.Sinf, maps.FT, maps.FSGu
     N, n = Y.shape
     q, nu, m = Gw.shape[1], u.shape[1], z.shape[1]
     S = np.zeros((n, n))
@@ -874,8 +981,7 @@ WEIGHT_PER_PATTERN = 2    # samples differ in their measured outputs: R̃ = Rt[p
 
 
 @njit(cache=True)
-def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, slot, srow,
-                   frozen, Y, z, u, x0, chunk, X, LAM, R):
+def forward_states(dyn, meas, rec, gains, rows, maps, x0, chunk, out):
     """Forward smoother, MATH §2, chunk by chunk: the recursion, then BLAS per chunk:
 
         x̂_{k+1} = A_s x̂_k + g_k on frozen steps (slot[k] = −1),  A_s = (I − ΓwK_B)Φ,
@@ -890,8 +996,19 @@ def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, 
     Three products per chunk: u [((I − ΓwK_B)Γu)ᵀ | Dᵀ] (``UT``; Γuᵀ in place of the first
     block when nothing froze), y_{k+1|k+1}(ΓwK_w)ᵀ (``MT``) before the recursion,
     x̂ [Hᵀ | S∞] (``XT``) after it; ``AsT`` = A_sᵀ.
-    Writes X (x̂), R (r) and LAM (λ); returns ½Σ ν_kᵀr_k.
+    Writes X (x̂), R (r) and LAM (λ); returns ½Σ ν_kᵀr_k. ``dyn`` :class:`Dynamics`
+    (Φ (n, n)), ``meas`` :class:`Measurement` (H, D unused: in ``XT``, ``UT``), ``rec``
+    :class:`Record`, ``gains`` :class:`Gains` and ``rows`` :class:`Rows` of
+    :func:`backward_filter`, ``maps`` :class:`ChunkMaps`, ``out`` :class:`Trajectory`
+    (x, lam, r filled).
     """
+    Phi, Gu, Gw = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w
+    Rt, pat, rdiag, rmode = meas.Rt, meas.pat, meas.rdiag, meas.rmode
+    u, z = rec.u, rec.z
+    KB, wB, slot = gains.KB, gains.wB, gains.slot
+    Y, srow = rows.Y, rows.srow
+    AsT, UT, MT, XT, frozen = maps.AsT, maps.UT, maps.MT, maps.XT, maps.frozen
+    X, LAM, R = out.x, out.lam, out.r
     N = z.shape[0]
     n, nu, q, m = Phi.shape[0], u.shape[1], Gw.shape[1], z.shape[1]
     PhiT = np.ascontiguousarray(Phi.T)
@@ -984,7 +1101,7 @@ def forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, KB, wB, 
 
 
 @njit(cache=True)
-def multipliers_gradient(Phi, H, Wmap, srow, Sck, Y, X, u, chunk, LAM, R, Wh, G):
+def multipliers_gradient(dyn, meas, rec, rows, Wmap, chunk, out, G):
     """Multipliers on the remaining rows, ŵ and all gradient matrices, k = N−1 … 0:
 
         λ_k = S_{k|k}x̂_k − y_{k|k}       where S_{k|k} is stored (srow[k] ≥ 0, anchors),
@@ -995,7 +1112,12 @@ def multipliers_gradient(Phi, H, Wmap, srow, Sck, Y, X, u, chunk, LAM, R, Wh, G)
                                              matrix of MATH §2 is a block of G).
 
     The anchors keep the adjoint recursion, unstable backwards when Φ is (|eig Φ| > 1),
-    within rounding."""
+    within rounding. ``dyn`` :class:`Dynamics` (Φ), ``meas`` :class:`Measurement` (H),
+    ``rec`` :class:`Record` (u), ``rows`` :class:`Rows` (Y, srow, Sck); ``out``
+    :class:`Trajectory`: reads x, r, fills lam (rows srow ≠ −1) and w; G filled."""
+    Phi, H, u = dyn.Phi, meas.H, rec.u
+    srow, Sck, Y = rows.srow, rows.Sck, rows.Y
+    X, LAM, R, Wh = out.x, out.lam, out.r, out.w
     N, n = X.shape
     m, q, nu = H.shape[0], Wmap.shape[1], u.shape[1]
     t = np.zeros(n)

@@ -7,6 +7,8 @@ from functools import lru_cache
 import numpy as np
 
 from . import kernels
+from .kernels import (ChunkMaps, Dynamics, FrozenMaps, Gains, Information, Measurement, Record,
+                      Rows, Trajectory)
 from .linalg import spd_inverse, spd_solve, sym
 from .data import measurement_patterns as patterns  # noqa: F401  (re-exported)
 
@@ -166,27 +168,28 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
     slot = np.full(steps, -1, dtype=np.int64)
     KBc, Kwc = np.zeros((q, n)), np.zeros((q, n))
     room = min(steps, STEADY_ROOM) if steady else steps
+    dyn, info, rec = Dynamics(Phis, Gu, Gw, Qinv), Information(W, L, D, pat, full), Record(u, z)
     if Phis.shape[0] > 1 or N <= SHORT_RECORD:
         wB = np.zeros((steps, q))
         while True:
             KB = np.zeros((room, q, n))
             S0, y0, used = kernels.backward_information(
-                Phis, Gu, Gw, Qinv, W, L, pat, full, D, u, z, KB, slot, KBc, Kwc, wB,
-                FREEZE_TOL if steady else 0.0)
+                dyn, info, rec, Gains(KB, wB, slot, KBc, Kwc), FREEZE_TOL if steady else 0.0)
             if used >= 0:
-                return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv)
+                return BackwardPass(S0, y0, KB[:used], slot, KBc, wB, Qinv, Kwc=Kwc)
             room = steps  # slow convergence or many gaps: keep every exact step
     Y = _take(workspace, "y", (N, n))
     srow = np.empty(N, dtype=np.int64)
     S0, Sinf = np.zeros((n, n)), np.zeros((n, n))
-    FT, FSGu = np.zeros((n, n)), np.zeros((n, Gu.shape[1]))
+    maps = FrozenMaps(Sinf, np.zeros((n, n)), np.zeros((n, Gu.shape[1])))
+    dyn = dyn._replace(Phi=Phis[0])
     while True:
         KB = np.empty((room, q, n))
         wB = np.empty((room, q))
         Sck = np.empty(((room + 1) // ANCHOR_EVERY + 2, n, n))
         used, nck, frozen = kernels.backward_filter(
-            Phis[0], Gu, Gw, Qinv, W, L, D, pat, full, z, u, FREEZE_TOL if steady else 0.0,
-            ANCHOR_EVERY, CHUNK, Y, KB, wB, slot, srow, Sck, S0, Sinf, KBc, Kwc, FT, FSGu)
+            dyn, info, rec, Gains(KB, wB, slot, KBc, Kwc), Rows(Y, srow, Sck, S0), maps,
+            FREEZE_TOL if steady else 0.0, ANCHOR_EVERY, CHUNK)
         if used == -2:
             raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
         if used >= 0:
@@ -246,17 +249,25 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
     rdiag = np.ascontiguousarray(np.diag(Rt[0]))
     rmode = (kernels.WEIGHT_PER_PATTERN if not single else kernels.WEIGHT_DIAGONAL
              if not np.any(Rt[0] - np.diag(rdiag)) else kernels.WEIGHT_DENSE)
-    cost = kernels.forward_states(Phi, Gu, Gw, AsT, UT, MT, XT, Rt, rdiag, rmode, pat, bp.KB,
-                                  bp.wB, bp.slot, bp.srow, bp.frozen, bp.Y, z, u,
-                                  np.asarray(x0, dtype=float), CHUNK, X, LAM, R)
+    dyn, meas, rec = (Dynamics(Phi, Gu, Gw, bp.Qinv), Measurement(H, D, Rt, pat, rdiag, rmode),
+                      Record(u, z))
+    rows, out = Rows(bp.Y, bp.srow, bp.Sck, bp.S0), Trajectory(X, Wh, LAM, R)
+    cost = kernels.forward_states(dyn, meas, rec, _gains(bp), rows,
+                                  ChunkMaps(AsT, UT, MT, XT, bp.frozen),
+                                  np.asarray(x0, dtype=float), CHUNK, out)
     G = np.empty((n + m, n + nu + q))
-    kernels.multipliers_gradient(Phi, H, np.ascontiguousarray(-(Gw @ bp.Q)), bp.srow,
-                                 bp.Sck, bp.Y, X, u, CHUNK, LAM, R, Wh, G)
+    kernels.multipliers_gradient(dyn, meas, rec, rows, np.ascontiguousarray(-(Gw @ bp.Q)),
+                                 CHUNK, out, G)
     cost -= 0.5 * float(np.sum(Gw * G[:n, n + nu:]))
     if P0inv is not None:
         d = X[0] - x0bar
         cost += 0.5 * d @ P0inv @ d
     return Smoothed(X, Wh, LAM, R, float(cost), G=G, u=u)
+
+
+def _gains(bp):
+    """The backward pass's gains as the forward kernels take them (:class:`kernels.Gains`)."""
+    return Gains(bp.KB, bp.wB, bp.slot, bp.KBc, bp.KBc if bp.Kwc is None else bp.Kwc)
 
 
 def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=None):
@@ -266,8 +277,9 @@ def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0i
     ws = np.empty((max(N - 1, 0), q))
     lam = np.empty((N, n))
     r = np.empty((N, m))
-    cost = kernels.forward_smoother(Phis, Gu, Gw, Hs, D, bp.Qinv, Rt, pat, u, z, bp.KB,
-                                    bp.slot, bp.KBc, bp.wB, x0, xs, ws, lam, r)
+    meas = Measurement(Hs, D, Rt, pat, np.zeros(0), kernels.WEIGHT_PER_PATTERN)
+    cost = kernels.forward_smoother(Dynamics(Phis, Gu, Gw, bp.Qinv), meas, Record(u, z),
+                                    _gains(bp), x0, Trajectory(xs, ws, lam, r))
     if P0inv is not None:
         d = xs[0] - x0bar
         cost += 0.5 * d @ P0inv @ d
