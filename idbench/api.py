@@ -146,8 +146,10 @@ def run_method(model: Model, dataset: Dataset, method: str,
         start = time.process_time()
         try:
             result = meth.fit(problem, options)
-        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-            # a method that fails outright where the cost at the start is not finite
+        except (ArithmeticError, ValueError, TypeError, np.linalg.LinAlgError):
+            # a method that fails outright where the cost at the start is not finite (a
+            # driver meeting a cost without gradient: TypeError) is given the input error
+            # that cost deserves; any other failure stays what it is (exit 1)
             failure = start_failure(meth, model, dataset, options, sources)
             if failure is not None:
                 raise failure from None

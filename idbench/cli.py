@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, one_line, quote
 
 
 class _Parser(argparse.ArgumentParser):
@@ -103,7 +103,7 @@ def build_parser():
                    help="a method below, or a plug-in file PATH.py (default smoothing-id)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a method option (repeatable; each key once), below")
-    p.add_argument("--weight", action="append", type=float, default=[], metavar="W",
+    p.add_argument("--weight", action="append", type=_strict_float, default=[], metavar="W",
                    help="maneuver weight, once per data file in order (default 1 each)")
     p.add_argument("--output", metavar="FILE.json",
                    help="write the JSON there instead of stdout")
@@ -122,7 +122,7 @@ def build_parser():
     p.add_argument("model", help="the model file (as given to identify, or FITTED.toml)")
     p.add_argument("fit", help="the JSON identify --output wrote (parameters → estimate)")
     p.add_argument("data", nargs="+", help="one CSV file per maneuver")
-    p.add_argument("--lags", type=int, default=20,
+    p.add_argument("--lags", type=_strict_int, default=20,
                    help="autocorrelation lags and Ljung–Box degrees of freedom (default 20; "
                         "at most N − 2)")
     p.add_argument("--output", metavar="DIR", help="write the files there (created if missing)")
@@ -134,7 +134,8 @@ def build_parser():
     p.lazy_epilog = _scenarios_text
     p.add_argument("scenario", help="a shipped scenario's name or a file's path (its "
                    "[simulation] table is required)")
-    p.add_argument("--seed", type=int, help="noise seed ≥ 0 (default: simulation.seed)")
+    p.add_argument("--seed", type=_strict_int,
+                   help="noise seed ≥ 0 (default: simulation.seed)")
     p.add_argument("--variant", help="write this variant's model file")
     p.add_argument("--output", required=True, metavar="DIR", help="created if missing")
 
@@ -149,9 +150,10 @@ def build_parser():
                         "[bench] default = true)")
     p.add_argument("--methods", metavar="A,B", help="comma-separated method names (default: "
                    "the scenario's bench.methods)")
-    p.add_argument("--seeds", type=int, default=None,
+    p.add_argument("--seeds", type=_strict_int, default=None,
                    help="noise realizations per scenario (default: the scenario's bench.seeds, 1)")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--jobs", type=_strict_int, default=1,
+                   help="worker processes (default 1)")
     p.add_argument("--output", default="results", metavar="DIR",
                    help="result folder (default results)")
     p.add_argument("--quick", action="store_true", help="fewer repeats and sizes")
@@ -168,19 +170,25 @@ def build_parser():
     return ap
 
 
-def _check_target(path, option, inputs=()):
-    """An output path must not be a directory nor one of the command's inputs."""
-    if not path:
-        return
-    target = Path(path)
-    if target.is_dir():
-        raise InputError("option", option, f"{path} is a directory")
-    for item in inputs:
-        try:
-            if Path(item).exists() and target.exists() and target.samefile(item):
-                raise InputError("option", option, f"{path} is an input of this command")
-        except OSError:
-            continue
+def _strict_int(text):
+    """An integer option: ASCII digits with an optional sign (no '1_0', no other scripts'
+    digits)."""
+    import re
+    if not re.fullmatch(r"[+-]?[0-9]+", text.strip(), re.ASCII):
+        raise argparse.ArgumentTypeError(f"invalid int value: {quote(text)}")
+    return int(text)
+
+
+def _strict_float(text):
+    """A number option: ASCII digits, an optional fraction and exponent (no '1_0', no
+    other scripts' digits; nan and inf are refused by the option's own range check)."""
+    from .data import _plain
+    try:
+        if not _plain(text):
+            raise ValueError
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {quote(text)}") from None
 
 
 def cmd_list(args):
@@ -197,15 +205,19 @@ def cmd_list(args):
 def cmd_identify(args):
     from .api import load_data, run_method
     from .data import atomic_write
+    from .io import check_output_file
     from .model import load_model
     inputs = [args.model, *args.data]
-    _check_target(args.output, "--output", inputs)
-    _check_target(args.save_model, "--save-model", inputs)
-    if args.output and args.save_model and Path(args.output) == Path(args.save_model):
+    if args.output is not None:
+        check_output_file(args.output, "--output", inputs)
+    if args.save_model is not None:
+        check_output_file(args.save_model, "--save-model", inputs)
+    if args.output is not None and args.save_model is not None and \
+            Path(args.output).resolve() == Path(args.save_model).resolve():
         raise InputError("option", "--save-model", "the same file as --output")
     model = load_model(args.model)
     dataset = load_data(model, args.data, args.weight or None)
-    result = run_method(model, dataset, args.method, args.option)
+    result = run_method(model, dataset, args.method, args.option, sources=args.data)
     text = json.dumps(result.to_json(), indent=1)
     if args.save_model:
         result.save_model(args.save_model)
@@ -221,13 +233,15 @@ def cmd_identify(args):
 
 def cmd_validate(args):
     from .api import load_data
+    from .io import check_output_dir
     from .model import load_model
-    from .validate import read_fit, validation, write_validation
-    out = Path(args.output) if args.output else None
-    if out is not None and out.exists() and not out.is_dir():
-        raise InputError("option", "--output", f"{out} exists and is not a directory")
+    from .validate import output_files, read_fit, validation, write_validation
     if args.lags < 1:
         raise InputError("option", "--lags", "must be ≥ 1")
+    out = None
+    if args.output is not None:
+        out = check_output_dir(args.output, "--output", files=output_files(args.data),
+                               inputs=[args.model, args.fit, *args.data])
     model = load_model(args.model)
     theta = read_fit(args.fit, model)
     dataset = load_data(model, args.data)
@@ -244,6 +258,8 @@ def cmd_validate(args):
 
 def cmd_simulate(args):
     from .data import atomic_write, write_csv
+    from .io import check_output_dir
+    from .scenario import check_simulation
     from .simulate import find_scenario, model_document, toml_dumps
     if args.seed is not None and args.seed < 0:
         raise InputError("option", "--seed", "must be ≥ 0")
@@ -252,11 +268,15 @@ def cmd_simulate(args):
         raise InputError(args.scenario, "simulation", "missing: nothing to simulate (add a "
                          "[simulation] table: seed, samples, [[simulation.maneuvers]])")
     if args.variant and args.variant not in scenario.variants:
-        raise InputError("option", "--variant", f"unknown variant {args.variant!r} "
+        raise InputError("option", "--variant", f"unknown variant {quote(args.variant)} "
                          f"(known: {', '.join(scenario.variants)})")
-    dataset = scenario.simulate(args.seed, raw=True)
+    check_simulation(scenario)
+    mans = scenario.doc["simulation"].get("maneuvers") or [{"name": "maneuver"}]
+    files = ["model.toml"] + [f"{m.get('name', f'maneuver{j + 1}')}.csv"
+                              for j, m in enumerate(mans)]
+    out = check_output_dir(args.output, "--output", files=files, inputs=[scenario.path])
     model = scenario.model(args.variant)
-    out = Path(args.output)
+    dataset = scenario.simulate(args.seed, raw=True)
     text = toml_dumps(model_document(scenario, args.variant))
     atomic_write(out / "model.toml", text)
     for man in dataset.maneuvers:
@@ -271,8 +291,12 @@ def cmd_bench(args):
 
 
 def cmd_report(args):
+    from .io import check_output_dir
     from .report import write_report
-    write_report(Path(args.dir))
+    folder = Path(args.dir)
+    if folder.exists() or folder.is_symlink():   # a missing folder: "no results here"
+        check_output_dir(folder, "DIR", files=["REPORT.md"], patterns=("*.png",))
+    write_report(folder)
     print(f"wrote {Path(args.dir) / 'REPORT.md'}")
     return 0
 
@@ -299,8 +323,16 @@ def main(argv=None):
     except KeyboardInterrupt:
         sys.stderr.write("idbench: interrupted\n")
         return 130
+    except BrokenPipeError:     # stdout closed by the reader (`idbench … | head`): quietly
+        import os
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
     except Exception as exc:  # anything else: one line, exit 1
-        sys.stderr.write(f"idbench: internal error: {type(exc).__name__}: {exc}\n")
+        text = one_line(f"{type(exc).__name__}: {exc}")
+        sys.stderr.write(f"idbench: internal error: {text[:500]}\n")
         return 1
 
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 import csv
 import math
 import os
+import stat
 import tempfile
 from dataclasses import dataclass, field
 from functools import cached_property
+from io import StringIO
 from pathlib import Path
 
 import numpy as np
@@ -74,39 +76,127 @@ def make_maneuver(u, z, name="maneuver"):
                     np.ascontiguousarray(np.where(mask, z, 0.0)), mask, name)
 
 
-def _cell(path, row, col, text, allow_missing):
-    text = text.strip()
-    if text == "" or text.lower() == "nan":
-        if allow_missing:
-            return math.nan
-        raise InputError(path, col, f"row {row}: empty or NaN (inputs must be finite)")
+# -- reading -----------------------------------------------------------------------------
+# A cell is a number written with ASCII digits (`1`, `-0.5`, `2.5e-3`, `.5`; spaces around
+# allowed), or missing: empty, or NaN in any spelling and sign (`nan`, `NaN`, `-nan`,
+# `+NAN`) — a missing measurement in an output column, an error in an input or time column.
+# Infinite values, `_` digit separators, non-ASCII digits or spaces, and magnitudes above
+# MAX_MAGNITUDE (their squares would overflow the cost) are errors (docs/data-files.md §2).
+
+MAX_MAGNITUDE = 1e100
+STEP_TOLERANCE = 0.05    # |t_{k+1} − t_k − dt| ≤ 0.05·dt at every step …
+DRIFT_TOLERANCE = 0.5    # … and |t_k − t_0 − k·dt| ≤ 0.5·dt at every sample
+CHUNK = 65536            # rows converted at a time (bounded memory for long records)
+
+
+def _plain(text):
+    return text.isascii() and "_" not in text
+
+
+def _bad_cell(path, row, col, text, allow_missing):
+    """The InputError for one cell that failed the fast conversion."""
+    shown = repr(text.strip()[:40])
+    stripped = text.strip()
+    if not _plain(text):
+        raise InputError(path, col, f"row {row}: not a number: {shown} (ASCII digits only, "
+                         "no '_' separators)")
     try:
-        value = float(text)
+        value = float(stripped) if stripped else math.nan
     except ValueError:
-        raise InputError(path, col, f"row {row}: not a number: {text[:40]!r}") from None
-    if not math.isfinite(value):
-        raise InputError(path, col, f"row {row}: not finite: {text[:40]!r}")
-    return value
+        raise InputError(path, col, f"row {row}: not a number: {shown}") from None
+    if math.isnan(value):
+        if allow_missing:
+            return
+        raise InputError(path, col, f"row {row}: empty or NaN (inputs must be finite)")
+    if math.isinf(value):
+        raise InputError(path, col, f"row {row}: not finite: {shown}")
+    if abs(value) > MAX_MAGNITUDE:
+        raise InputError(path, col, f"row {row}: {shown} is too large (|value| ≤ "
+                         f"{MAX_MAGNITUDE:g}: its square would overflow the cost)")
 
 
-def _read_rows(path):
+def convert_cells(path, col, cells, allow_missing, first_row=2):
+    """Float array of a column's cells (rows numbered from ``first_row``): NaN where a cell
+    is missing (``allow_missing``), else an :class:`InputError` naming the file, the
+    column and the row of the first bad cell."""
+    if allow_missing:
+        cells = [c if c and not c.isspace() else "nan" for c in cells]
+    values = None
+    if _plain("".join(cells)):
+        try:
+            values = np.array(cells, dtype=float)
+        except ValueError:
+            values = None
+    if values is not None:
+        bad = np.isinf(values) | (np.abs(values) > MAX_MAGNITUDE)
+        if not allow_missing:
+            bad |= np.isnan(values)
+        if not bad.any():
+            return values
+    for k, text in enumerate(cells):     # the slow path names the first bad cell
+        _bad_cell(path, first_row + k, col, text, allow_missing)
+    return np.array([float(c.strip() or "nan") for c in cells])
+
+
+def _blank(row):
+    return len(row) <= 1 and not "".join(row).strip()
+
+
+def read_columns(path, required, missing_ok=(), optional=()):
+    """{name: float array} of the columns ``required`` (and ``optional`` ones present) of
+    a CSV file, read in chunks of :data:`CHUNK` rows; columns in ``missing_ok`` may have
+    missing cells (NaN). Blank lines are dropped (a row of empty cells stays: rows are
+    numbered after dropping them, the header being row 1)."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
+        fh = open(path, newline="", encoding="utf-8-sig")
     except OSError as exc:
-        raise InputError(path, "", f"cannot read: {exc.strerror}") from None
+        raise InputError(path, "", f"cannot read: {exc.strerror or exc}") from None
+    try:
+        with fh:
+            reader = csv.reader(fh)
+            header = None
+            for row in reader:
+                if not _blank(row):
+                    header = [h.strip() for h in row]
+                    break
+            if header is None:
+                raise InputError(path, "", "empty file (no header)")
+            for name in required:
+                if name not in header:
+                    raise InputError(path, name, "column missing")
+            if len(set(header)) != len(header):
+                raise InputError(path, "header", "column names repeat")
+            wanted = list(required) + [n for n in optional if n in header]
+            index = {n: header.index(n) for n in wanted}
+            width, chunk, parts, count = len(header), [], {n: [] for n in wanted}, 0
+
+            def flush():
+                first = count - len(chunk) + 2
+                for n, j in index.items():
+                    parts[n].append(convert_cells(path, n, [r[j] for r in chunk],
+                                                  n in missing_ok, first))
+                chunk.clear()
+
+            for row in reader:
+                if len(row) != width:
+                    if _blank(row):
+                        continue
+                    raise InputError(path, "", f"row {count + 2}: {len(row)} cells, header "
+                                     f"has {width}")
+                chunk.append(row)
+                count += 1
+                if len(chunk) >= CHUNK:
+                    flush()
+            if chunk:
+                flush()
     except (UnicodeDecodeError, csv.Error) as exc:
-        raise InputError(path, "", f"not a CSV text file: {exc}") from None
-    # blank lines go; a row of empty cells stays (missing measurements keep their place)
-    rows = [r for r in rows if not (len(r) <= 1 and not "".join(r).strip())]
-    if not rows:
-        raise InputError(path, "", "empty file (no header)")
-    header = [h.strip() for h in rows[0]]
-    body = rows[1:]
-    if not body:
+        raise InputError(path, "", f"not a CSV text file: {str(exc)[:80]}") from None
+    except OSError as exc:
+        raise InputError(path, "", f"cannot read: {exc.strerror or exc}") from None
+    if count == 0:
         raise InputError(path, "", "no data rows after the header")
-    return header, body
+    return {n: np.concatenate(p) if len(p) > 1 else p[0] for n, p in parts.items()}
 
 
 def measured_inputs(model):
@@ -116,43 +206,41 @@ def measured_inputs(model):
     return tuple(n for n in model.inputs if n not in synthetic)
 
 
-def _check_time(path, t, dt):
-    if len(t) > 1:
-        steps = np.diff(t)
-        if np.any(np.abs(steps - dt) > 1e-6 * dt):
-            k = int(np.argmax(np.abs(steps - dt)))
-            raise InputError(path, "time", f"step {steps[k]:g} s at row {k + 3} differs "
-                             f"from dt = {dt:g} s")
+def check_time(path, t, dt):
+    """The ``time`` column against the model's dt: every step within
+    :data:`STEP_TOLERANCE`·dt of dt, and every t_k within :data:`DRIFT_TOLERANCE`·dt of
+    t_0 + k·dt (millisecond-rounded 30 Hz or 50 Hz stamps pass; a missing sample or a
+    wrong rate does not)."""
+    if len(t) < 2:
+        return
+    steps = np.diff(t)
+    off = np.abs(steps - dt) > STEP_TOLERANCE * dt
+    if off.any():
+        k = int(np.argmax(off))
+        raise InputError(path, "time", f"step {steps[k]:.6g} s at row {k + 3} differs from "
+                         f"dt = {dt:.6g} s (by more than {STEP_TOLERANCE:g}·dt)")
+    drift = t - t[0] - np.arange(t.size) * dt
+    far = np.abs(drift) > DRIFT_TOLERANCE * dt
+    if far.any():
+        k = int(np.argmax(far))
+        raise InputError(path, "time", f"row {k + 2}: t = {t[k]:.10g} s is {drift[k]:+.3g} s "
+                         f"from t0 + k·dt (more than dt/2; dt = {dt:.6g} s): the steps drift")
 
 
 def read_csv(path, model):
     """One maneuver as recorded (its u holds the :func:`measured_inputs`), before the model
     file's delays and detrending (:func:`prepare`)."""
     path = Path(path)
-    header, body = _read_rows(path)
-    for name in list(measured_inputs(model)) + list(model.outputs):
-        if name not in header:
-            raise InputError(path, name, "column missing")
-    if len(set(header)) != len(header):
-        raise InputError(path, "header", "column names repeat")
-    for i, r in enumerate(body, start=2):
-        if len(r) != len(header):
-            raise InputError(path, "", f"row {i}: {len(r)} cells, header has {len(header)}")
-    col = {h: j for j, h in enumerate(header)}
-
-    def column(name, allow_missing):
-        return np.array([_cell(path, i, name, r[col[name]], allow_missing)
-                         for i, r in enumerate(body, start=2)])
-
     inputs = measured_inputs(model)
-    u = np.column_stack([column(n, False) for n in inputs]) if inputs else \
-        np.zeros((len(body), 0))
-    z = np.column_stack([column(n, True) for n in model.outputs])
+    cols = read_columns(path, list(inputs) + list(model.outputs),
+                        missing_ok=set(model.outputs), optional=["time"])
+    N = cols[model.outputs[0]].size
+    u = np.column_stack([cols[n] for n in inputs]) if inputs else np.zeros((N, 0))
+    z = np.column_stack([cols[n] for n in model.outputs])
     t0 = 0.0
-    if "time" in col:
-        t = column("time", False)
-        _check_time(path, t, model.dt)
-        t0 = float(t[0])
+    if "time" in cols:
+        check_time(path, cols["time"], model.dt)
+        t0 = float(cols["time"][0])
     man = make_maneuver(u, z, name=path.stem)
     return Maneuver(man.u, man.z, man.mask, man.name, t0=t0)
 
@@ -176,15 +264,23 @@ def read_frame(frame, model, name="maneuver"):
     def column(col, allow_missing):
         if col not in data:
             raise InputError(name, col, "column missing")
+        raw = data[col].to_numpy()
+        if raw.dtype == object and any(isinstance(x, str) for x in raw):
+            # text cells follow the CSV rules (ASCII digits, NaN missing, …); rows from 0
+            return convert_cells(name, col, ["" if x is None else str(x) for x in raw],
+                                 allow_missing, first_row=0)
         try:
-            v = np.asarray(data[col].to_numpy(), dtype=float)
-        except (TypeError, ValueError):
+            v = np.asarray(raw, dtype=float)
+        except (TypeError, ValueError, OverflowError):
             raise InputError(name, col, "not a number (a non-numeric cell)") from None
-        bad = np.isinf(v) if allow_missing else ~np.isfinite(v)
+        bad = np.isinf(v) | (np.abs(v) > MAX_MAGNITUDE)
+        if not allow_missing:
+            bad |= np.isnan(v)
         if bad.any():
             k = int(np.argmax(bad))
-            what = "not finite" if allow_missing else "empty, NaN or infinite (inputs must " \
-                                                       "be finite)"
+            what = ("empty, NaN or infinite (inputs must be finite)" if not np.isfinite(v[k])
+                    and not allow_missing else "not finite" if not np.isfinite(v[k]) else
+                    f"too large (|value| ≤ {MAX_MAGNITUDE:g})")
             raise InputError(name, col, f"row {k}: {what}: {v[k]!r}")
         return v
 
@@ -195,7 +291,7 @@ def read_frame(frame, model, name="maneuver"):
     t0 = 0.0
     if "time" in data:
         t = column("time", False)
-        _check_time(name, t, model.dt)
+        check_time(name, t, model.dt)
         t0 = float(t[0])
     man = make_maneuver(u, z, name=name)
     return Maneuver(man.u, man.z, man.mask, man.name, t0=t0)
@@ -270,29 +366,62 @@ def prepare(model, maneuver, source="<data>"):
                     maneuver.name, removed=removed, t0=maneuver.t0)
 
 
+def exact_times(t0, dt, N):
+    """The time stamps t_k = t0 + k·dt, k = 0 … N−1, as decimal strings computed exactly
+    from the shortest decimals of t0 and dt (``repr``: what the model file states), in
+    integer arithmetic — no accumulated rounding, no digits lost (0.05 s gives 0, 0.05,
+    0.1, 0.15, …; 1/30 s gives 0.03333333333333333·k to the last digit)."""
+    from decimal import Decimal
+    d, o = Decimal(repr(float(dt))), Decimal(repr(float(t0)))
+    places = max(-min(d.as_tuple().exponent, o.as_tuple().exponent, 0), 0)
+    step, start = int(d.scaleb(places)), int(o.scaleb(places))
+    if places == 0:
+        return [str(start + k * step) for k in range(N)]
+    out = []
+    for k in range(N):
+        v = start + k * step
+        digits = str(abs(v)).rjust(places + 1, "0")
+        frac = digits[-places:].rstrip("0")
+        out.append(("-" if v < 0 else "") + digits[:-places] + ("." + frac if frac else ""))
+    return out
+
+
 def write_csv(path, model, maneuver, dt=None):
-    """Write a maneuver as CONTRACT §2 (time column, inputs, outputs; missing cells empty)."""
+    """Write a maneuver as CONTRACT §2: a ``time`` column t_k = t_0 + k·dt (exact,
+    :func:`exact_times`), the inputs, the outputs in round-trip precision (``repr``),
+    missing cells empty, names quoted where they need it (the csv module) — what
+    :func:`read_csv` reads back exactly."""
     dt = model.dt if dt is None else dt
     inputs = measured_inputs(model)
     u = maneuver.u
     if u.shape[1] != len(inputs):   # a maneuver as the model sees it: drop constant inputs
         u = u[:, [model.inputs.index(n) for n in inputs]]
-    header = ["time"] + list(inputs) + list(model.outputs)
-    lines = [",".join(header)]
-    for k in range(maneuver.N):
-        cells = [f"{maneuver.t0 + k * dt:.6g}"] + [repr(float(v)) for v in u[k]]
-        cells += [repr(float(v)) if ok else "" for v, ok in zip(maneuver.z[k], maneuver.mask[k])]
-        lines.append(",".join(cells))
-    atomic_write(path, "\n".join(lines) + "\n")
+    z = np.where(maneuver.mask, maneuver.z, np.nan)
+    columns = [u[:, j] for j in range(u.shape[1])] + [z[:, i] for i in range(z.shape[1])]
+    text = [exact_times(maneuver.t0, dt, maneuver.N)]
+    text += [["" if v != v else repr(v) for v in c.astype(float).tolist()] for c in columns]
+    buf = StringIO()
+    csv.writer(buf, lineterminator="\n").writerow(["time"] + list(inputs) + list(model.outputs))
+    buf.write("\n".join(map(",".join, zip(*text))) + "\n")   # numbers need no quoting
+    atomic_write(path, buf.getvalue())
 
 
 def atomic_write(path, text):
     """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
     path = Path(path)
+    try:    # the last guard: never replace a link, a device, a FIFO or a directory
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        mode = None
+    except OSError as exc:
+        raise InputError(path, "", f"cannot write: {exc.strerror or exc}") from None
+    if mode is not None and not stat.S_ISREG(mode):
+        raise InputError(path, "", "not a regular file (a link, directory, device or FIFO):"
+                         " not replaced")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
         umask = os.umask(0)
         os.umask(umask)

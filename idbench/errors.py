@@ -1,5 +1,30 @@
 """Errors that reach the user as one line (docs/cli.md: exit status 2, no traceback)."""
 
+QUOTE_LIMIT = 80    # characters of a user's text (an expression, a value) a message quotes
+
+
+def quote(value, limit=QUOTE_LIMIT):
+    """``repr`` of a user's value for a message, at most ``limit`` characters of its text
+    (longer texts end with "…" and their length)."""
+    if isinstance(value, str):
+        if len(value) <= limit:
+            return repr(value)
+        return repr(value[:limit]) + f"… ({len(value)} characters)"
+    try:
+        text = repr(value)
+    except Exception:  # pragma: no cover - a value without a usable repr
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit] + "…"
+
+
+def one_line(text):
+    """``text`` with line breaks and other control characters escaped: a message stays on
+    one line whatever the file names and values in it."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text)
+
 
 class InputError(Exception):
     """Bad user input: a model file, a data file or an option.
@@ -15,7 +40,7 @@ class InputError(Exception):
 
     def line(self):
         where = f"{self.source}: {self.field}" if self.field else self.source
-        return f"{where}: {self.message}"
+        return one_line(f"{where}: {self.message}")
 
 
 class EvaluationError(FloatingPointError):

@@ -15,11 +15,16 @@ from __future__ import annotations
 import math
 import re
 
+from .errors import quote
+
 MAX_DEPTH = 64          # nested parentheses and unary signs
 MAX_TREE_DEPTH = 200    # depth of the parse tree (a chain a+a+…+a is as deep as it is long)
 MAX_LENGTH = 2000
-_NUMBER = r"\d+\.?\d*(?:[eE][+-]?\d+)?|\.\d+(?:[eE][+-]?\d+)?"
-_TOKEN = re.compile(rf"\s*(?:({_NUMBER})|([A-Za-z_][A-Za-z_0-9]*)|(.))")
+# ASCII only: digits 0-9 (no '_' separators, no other scripts' digits), ASCII spaces
+_NUMBER = r"[0-9]+\.?[0-9]*(?:[eE][+-]?[0-9]+)?|\.[0-9]+(?:[eE][+-]?[0-9]+)?"
+_TOKEN = re.compile(rf"[ \t\r\n]*(?:({_NUMBER})|([A-Za-z_][A-Za-z_0-9]*)|(.))", re.ASCII | re.S)
+_WORD = re.compile(r"[A-Za-z_0-9.]+", re.ASCII)
+NOT_NUMBERS = ("nan", "inf", "infinity")   # names that would read as non-finite numbers
 
 
 class ExprError(ValueError):
@@ -36,16 +41,25 @@ def _tokens(text):
         m = _TOKEN.match(text, pos)
         number, name, other = m.groups()
         if number is not None:
+            tail = _WORD.match(text, m.end())
+            if tail:
+                word = text[m.start(1):tail.end()]
+                raise ExprError(f"malformed number {quote(word, 20)} (digits 0-9 with an "
+                                "optional fraction and exponent; a product is written 2*h)")
             value = float(number)
             if not math.isfinite(value):
-                raise ExprError(f"number {number!r} is not finite")
+                raise ExprError(f"number {quote(number, 20)} is not finite")
             out.append(("num", value))
         elif name is not None:
+            if name.lower() in NOT_NUMBERS:
+                raise ExprError(f"{name!r} is not allowed: every entry must be a finite "
+                                "number or an expression in the parameters")
             out.append(("name", name))
         elif other in "+-*/()":
             out.append((other, None))
         else:
-            raise ExprError(f"unexpected character {other!r}")
+            raise ExprError(f"unexpected character {other!r}"
+                            + (" (ASCII characters only)" if not other.isascii() else ""))
         pos = m.end()
     return out
 
@@ -151,7 +165,7 @@ class Expr:
         self.names = frozenset(_names(self.tree, set()))
 
     def __repr__(self):
-        return f"Expr({self.text!r})"
+        return f"Expr({quote(self.text)})"
 
     def evaluate(self, values):
         """Value and gradient ``{name: d value / d name}`` at ``values`` (exact)."""

@@ -13,6 +13,8 @@ report shows its [bench.report] table (:mod:`idbench.scenario`).
 from __future__ import annotations
 
 import math
+import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import timing
-from .errors import InputError
+from .errors import InputError, quote
 from .io import write_json, write_table
 from .method import get_method, registry
 from .problem import Problem
@@ -447,13 +449,80 @@ def default_scenarios():
     return [n for n in list_scenarios() if find_scenario(n).doc.get("bench", {}).get("default")]
 
 
+# what bench may replace in its --output folder (checked before anything runs)
+OUTPUT_PATTERNS = ("*.csv", "*.png", "*.md", "*.json")
+JOBS_PER_CPU = 4                 # --jobs at most JOBS_PER_CPU × the CPUs (at least 4)
+ROW_BYTES = 100                  # memory of one CSV cell kept in a campaign's rows (Python)
+TRACE_ROWS = 20                  # iterations assumed per fit in the memory estimate
+DASK_ADDRESS = re.compile(r"(?:(?:tcp|tls)://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]"
+                          r"(?:[A-Za-z0-9.-]*[A-Za-z0-9])?):([0-9]{1,5})", re.ASCII)
+
+
+def max_jobs():
+    return max(4, JOBS_PER_CPU * (os.cpu_count() or 1))
+
+
+def physical_memory():
+    """Bytes of RAM of this machine (None when the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_dask(address):
+    """``--dask``: ``local``, ``tcp://HOST:PORT``, ``tls://HOST:PORT`` or ``HOST:PORT``
+    (port 1 … 65535), and the dask extra installed — before anything runs."""
+    if address is None:
+        return
+    if address != "local":
+        m = DASK_ADDRESS.fullmatch(address)
+        if not m or not 1 <= int(m.group(2)) <= 65535:
+            raise InputError("option", "--dask", f"{quote(address)} is not a scheduler "
+                             "address: give tcp://HOST:PORT, HOST:PORT or local")
+    import importlib.util
+    if importlib.util.find_spec("distributed") is None:
+        raise InputError("option", "--dask", "needs the optional dependencies dask and "
+                         "distributed (pip install 'idbench[dask]')")
+
+
+def campaign_bytes(scenarios, seeds, methods):
+    """A (generous) estimate of the memory the campaign's rows take: fits × (runs,
+    estimates, initial-state and trace cells) × :data:`ROW_BYTES`."""
+    total = 0
+    for sc in scenarios:
+        settings = bench_settings(sc)
+        n_seeds = seeds or int(settings.get("seeds", 1))
+        truth = sc.truth
+        p, n = truth.p, truth.n
+        mans = max(len(sc.doc.get("simulation", {}).get("maneuvers", []) or [1]), 1)
+        fits = 0
+        for v in sc.variants:
+            fits += len(methods or sc.settings(v).get("bench", {}).get(
+                "methods", settings.get("methods", PAPER_METHODS)))
+        cells = 20 + 8 * p + 8 * n * mans + TRACE_ROWS * (10 + 2 * p)
+        total += n_seeds * fits * cells * ROW_BYTES
+    return total
+
+
 def _check_args(args):
-    """Every input checked before anything runs or is written: options, methods, and each
+    """Every input checked before anything runs or is written: options (``--seeds`` ≤
+    10⁶ and within the memory, ``--jobs`` ≤ :func:`max_jobs`, ``--dask`` an address),
+    the output folder (writable, not a link; what it holds replaceable), methods, and each
     scenario file (:func:`idbench.scenario.validate`); returns the loaded scenarios."""
+    from .io import check_output_dir
+    from .scenario import MAX_SEEDS
     if args.seeds is not None and args.seeds < 1:
         raise InputError("option", "--seeds", "must be ≥ 1")
+    if args.seeds is not None and args.seeds > MAX_SEEDS:
+        raise InputError("option", "--seeds", f"{args.seeds}: at most {MAX_SEEDS:,}")
     if args.jobs < 1:
         raise InputError("option", "--jobs", "must be ≥ 1")
+    if args.jobs > max_jobs():
+        raise InputError("option", "--jobs", f"{args.jobs}: at most {max_jobs()} "
+                         f"({JOBS_PER_CPU} × the {os.cpu_count() or 1} CPUs here)")
+    check_dask(getattr(args, "dask", None))
+    check_output_dir(args.output, "--output")        # writable: before anything runs
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     for m in methods or []:
         get_method(m)
@@ -462,10 +531,21 @@ def _check_args(args):
     seen = {}
     for sc in scenarios:
         if sc.name in seen and seen[sc.name] != sc.path:
-            raise InputError(sc.path, "name", f"scenario name {sc.name!r} is also the name "
+            raise InputError(sc.path, "name", f"scenario name {quote(sc.name)} is also the name "
                              f"of {seen[sc.name]}: give one of them another name")
         seen[sc.name] = sc.path
     unique = list({sc.path: sc for sc in scenarios}.values())
+    out = check_output_dir(args.output, "--output", patterns=OUTPUT_PATTERNS,
+                           inputs=[sc.path for sc in unique])
+    partial = out / ".partial"
+    if partial.is_symlink() or (partial.exists() and not partial.is_dir()):
+        raise InputError("option", "--output", f"{partial} exists and is not a directory "
+                         "(bench keeps its resumable pieces there)")
+    need, have = campaign_bytes(unique, args.seeds, methods), physical_memory()
+    if have and need > have / 2:
+        raise InputError("option", "--seeds", f"the campaign would keep about "
+                         f"{need / 1e9:.3g} GB of result rows in memory, more than half of "
+                         f"this machine's {have / 1e9:.3g} GB: use fewer seeds")
     return names, methods, unique
 
 

@@ -11,6 +11,7 @@ through it with the Fréchet adjoint (one ``expm_frechet`` call for all paramete
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -18,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import expm, expm_frechet
 
-from .errors import EvaluationError, InputError
-from .expr import Expr, ExprError
+from .errors import EvaluationError, InputError, quote
+from .expr import NOT_NUMBERS, Expr, ExprError
 
 DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 CONTINUOUS = ("A", "B", "B_w", "H", "D")
@@ -31,6 +32,12 @@ PARAM_KEYS = {"initial", "prior_mean", "prior_std", "lower", "upper", "true"}
 DATA_KEYS = {"detrend", "keep", "offsets"}
 DETRENDS = ("none", "mean", "linear")
 OFFSET_INPUT = "_offset"  # the constant input (1 at every sample) that carries [data] offsets
+# sizes (docs/model-files.md §8): refused before any matrix is parsed, so that a model too
+# large to identify is said at once instead of filling the memory
+MAX_PARAMETERS = 2000     # p
+MAX_SIGNALS = 200         # n states, and each of: inputs, outputs, noise channels
+MAX_DEPTH = 32            # nesting of tables and arrays in a file
+IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z_0-9]*", re.ASCII)
 
 
 @dataclass(frozen=True)
@@ -349,17 +356,41 @@ def _names(src, doc, key, required=True):
         raise InputError(src, key, "missing (a list of names)")
     if not isinstance(val, list) or not all(isinstance(v, str) and v for v in val):
         raise InputError(src, key, "must be a list of non-empty names")
+    if len(val) > MAX_SIGNALS:
+        raise InputError(src, key, f"{len(val)} names: at most {MAX_SIGNALS}")
+    for v in val:
+        if v != v.strip() or not v.isprintable():
+            raise InputError(src, key, f"name {quote(v)}: no spaces around it and no control "
+                             "characters (it is a data-file column)")
     if len(set(val)) != len(val):
         raise InputError(src, key, "names repeat")
     return tuple(val)
 
 
-def _number(src, fld, value):
+def _float(src, fld, value):
+    """A TOML number as a float; an integer beyond the float range is an input error."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(src, fld, f"must be a number, got {value!r}")
+        raise InputError(src, fld, f"must be a number, got {quote(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise InputError(src, fld, f"too large for a float: an integer of {len(str(value))} "
+                         "digits") from None
+
+
+def _number(src, fld, value):
+    value = _float(src, fld, value)
     if not math.isfinite(value):
-        raise InputError(src, fld, f"must be finite, got {value!r}")
-    return float(value)
+        raise InputError(src, fld, f"must be finite, got {quote(value)}")
+    return value
+
+
+def _bound(src, fld, value):
+    """``lower``/``upper``: a number, ±inf allowed, NaN not."""
+    value = _float(src, fld, value)
+    if math.isnan(value):
+        raise InputError(src, fld, "must be a number or ±inf, got nan")
+    return value
 
 
 def _numeric_matrix(src, fld, value, rows, cols, symmetric_pd=False, allow_diffuse=False):
@@ -428,7 +459,7 @@ def _expr_matrix(src, fld, value, rows, cols):
                 try:
                     ex = Expr(v)
                 except ExprError as exc:
-                    raise InputError(src, where, f"{exc} in {v!r}") from None
+                    raise InputError(src, where, f"{exc} in {quote(v, 60)}") from None
                 entries.append((r, c, ex))
             else:
                 const[r, c] = _number(src, where, v)
@@ -437,14 +468,16 @@ def _expr_matrix(src, fld, value, rows, cols):
 
 def _parameter(src, name, spec):
     fld = f"parameters.{name}"
+    if not IDENTIFIER.fullmatch(name) or name.lower() in NOT_NUMBERS:
+        raise InputError(src, fld, "a parameter's name must be an ASCII identifier "
+                         "([A-Za-z_][A-Za-z_0-9]*, not nan or inf): expressions use it")
     if not isinstance(spec, dict) or "initial" not in spec:
         raise InputError(src, fld, "must be a table with an 'initial' value")
     unknown = set(spec) - PARAM_KEYS
     if unknown:
-        raise InputError(src, fld, f"unknown key {sorted(unknown)[0]!r}")
+        raise InputError(src, fld, f"unknown key {quote(sorted(unknown)[0])}")
     vals = {k: _number(src, f"{fld}.{k}", v) if k not in ("lower", "upper") else
-            float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else
-            _number(src, f"{fld}.{k}", v) for k, v in spec.items()}
+            _bound(src, f"{fld}.{k}", v) for k, v in spec.items()}
     par = Parameter(name=name, **vals)
     if (par.prior_std is None) != (par.prior_mean is None):
         raise InputError(src, fld, "prior_mean and prior_std go together")
@@ -465,7 +498,8 @@ def _delays(src, doc, inputs):
         if name not in inputs:
             raise InputError(src, f"delay.{name}", "not an input of the model")
         if isinstance(d, bool) or not isinstance(d, int) or d < 0:
-            raise InputError(src, f"delay.{name}", f"must be an integer ≥ 0 (samples), got {d!r}")
+            raise InputError(src, f"delay.{name}", f"must be an integer ≥ 0 (samples), got "
+                             f"{quote(d)}")
         out[name] = int(d)
     return out
 
@@ -482,13 +516,13 @@ def _data_table(src, doc, inputs, outputs):
     detrend = spec.get("detrend", "none")
     if detrend not in DETRENDS:
         raise InputError(src, "data.detrend", f"must be one of {', '.join(DETRENDS)}, "
-                         f"got {detrend!r}")
+                         f"got {quote(detrend)}")
     keep = spec.get("keep", [])
     if not isinstance(keep, list) or not all(isinstance(k, str) for k in keep):
         raise InputError(src, "data.keep", "must be a list of input or output names")
     for k in keep:
         if k not in inputs and k not in outputs:
-            raise InputError(src, "data.keep", f"{k!r} is not an input or output")
+            raise InputError(src, "data.keep", f"{quote(k)} is not an input or output")
     offsets = spec.get("offsets", {})
     if not isinstance(offsets, dict):
         raise InputError(src, "data.offsets", "must be a table { OUTPUT = \"PARAMETER\", … }")
@@ -497,9 +531,9 @@ def _data_table(src, doc, inputs, outputs):
             raise InputError(src, f"data.offsets.{out}", "not an output of the model")
         if isinstance(v, bool) or not isinstance(v, (str, int, float)):
             raise InputError(src, f"data.offsets.{out}", "must be an expression in the "
-                             f"parameters (a string) or a number, got {v!r}")
+                             f"parameters (a string) or a number, got {quote(v)}")
     if offsets and OFFSET_INPUT in set(inputs) | set(outputs):
-        raise InputError(src, "data.offsets", f"{OFFSET_INPUT!r} is reserved for the "
+        raise InputError(src, "data.offsets", f"{quote(OFFSET_INPUT)} is reserved for the "
                          "offsets' constant input")
     return {"detrend": detrend, "keep": tuple(keep), "offsets": dict(offsets),
             "synthetic": (OFFSET_INPUT,) if offsets else ()}
@@ -524,10 +558,11 @@ def _with_offsets(src, matrices, offsets, outputs, time, declared):
             try:
                 ex = Expr(v)
             except ExprError as exc:
-                raise InputError(src, where, f"{exc} in {v!r}") from None
+                raise InputError(src, where, f"{exc} in {quote(v, 60)}") from None
             missing = ex.names - declared
             if missing:
-                raise InputError(src, where, f"parameter {sorted(missing)[0]!r} is not declared")
+                raise InputError(src, where, f"parameter {quote(sorted(missing)[0])} is not "
+                                 "declared")
             entries.append((r, col, ex))
         else:
             const[r, col] = _number(src, where, v)
@@ -544,7 +579,7 @@ def model_from_dict(doc, source="<model>"):
     name = doc.get("name", Path(src).stem)
     time = doc.get("time", "discrete")
     if time not in ("discrete", "continuous"):
-        raise InputError(src, "time", f"must be 'discrete' or 'continuous', got {time!r}")
+        raise InputError(src, "time", f"must be 'discrete' or 'continuous', got {quote(time)}")
     if "dt" in doc:
         dt = _number(src, "dt", doc["dt"])
         if dt <= 0:
@@ -566,8 +601,12 @@ def model_from_dict(doc, source="<model>"):
                          "'time' is the data files' time column, not a signal name")
     clash = set(inputs) & set(outputs)
     if clash:
-        raise InputError(src, "outputs", f"{sorted(clash)[0]!r} is also an input")
+        raise InputError(src, "outputs", f"{quote(sorted(clash)[0])} is also an input")
     n, nu, m, nq = len(states), len(inputs), len(outputs), len(noises)
+    pars_doc = doc.get("parameters", {})
+    if isinstance(pars_doc, dict) and len(pars_doc) > MAX_PARAMETERS:
+        raise InputError(src, "parameters", f"{len(pars_doc)} parameters: at most "
+                         f"{MAX_PARAMETERS} (docs/model-files.md §8)")
 
     keys = DISCRETE if time == "discrete" else CONTINUOUS
     shapes = dict(zip(keys, ((n, n), (n, nu), (n, nq), (m, n), (m, nu))))
@@ -612,7 +651,6 @@ def model_from_dict(doc, source="<model>"):
     if P0 is not None and np.any(P0):  # all zeros: the initial state is known exactly
         P0 = _numeric_matrix(src, "initial_state.covariance", cov, n, n, symmetric_pd=True)
 
-    pars_doc = doc.get("parameters", {})
     if not isinstance(pars_doc, dict):
         raise InputError(src, "parameters", "must be a table")
     parameters = tuple(_parameter(src, k, v) for k, v in pars_doc.items())
@@ -628,7 +666,7 @@ def model_from_dict(doc, source="<model>"):
             missing = ex.names - declared
             if missing:
                 raise InputError(src, f"{_field(key)}[{r}][{c}]",
-                                 f"parameter {sorted(missing)[0]!r} is not declared")
+                                 f"parameter {quote(sorted(missing)[0])} is not declared")
             used |= ex.names
     if declared - used:
         raise InputError(src, f"parameters.{sorted(declared - used)[0]}",
@@ -662,8 +700,32 @@ def load_model(path):
         raise InputError(path, "", f"cannot read: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise InputError(path, "", "not UTF-8 text") from None
+    doc = parse_toml(path, text)
+    return model_from_dict(doc, source=str(path))
+
+
+def parse_toml(path, text):
+    """The TOML document of a model or scenario file; syntax errors, and nesting deeper
+    than :data:`MAX_DEPTH` (tomllib recurses: 50,000 ``[`` overflow its stack), are input
+    errors naming the file."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise InputError(path, "", f"TOML syntax: {exc}") from None
-    return model_from_dict(doc, source=str(path))
+        raise InputError(path, "", f"TOML syntax: {str(exc)[:200]}") from None
+    except RecursionError:
+        raise InputError(path, "", f"TOML nesting too deep (at most {MAX_DEPTH} levels of "
+                         "tables and arrays)") from None
+    check_depth(path, doc)
+    return doc
+
+
+def check_depth(path, doc, limit=MAX_DEPTH):
+    """InputError when tables and arrays nest deeper than ``limit`` (iterative walk)."""
+    stack = [(doc, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > limit:
+            raise InputError(path, "", f"TOML nesting too deep (more than {limit} levels of "
+                             "tables and arrays)")
+        children = node.values() if isinstance(node, dict) else node
+        stack.extend((c, depth + 1) for c in children if isinstance(c, (dict, list)))

@@ -32,12 +32,15 @@ import hashlib
 import math
 from pathlib import Path
 
-from .errors import InputError
+from .data import measured_inputs
+from .errors import InputError, quote
 from .simulate import find_scenario
 
 REFERENCE = Path(__file__).resolve().parent / "reference"
 MANIFEST = "scenarios.json"   # a results folder's report declarations (idbench report)
 PAPER_METHODS = ("smoothing-id", "filter-error-ml", "augmented-smoother")
+MAX_SEEDS = 1_000_000         # noise realizations of a campaign (bench --seeds, bench.seeds)
+MAX_REPEATS = 10_000          # timed repeats (bench.repeats)
 
 SECTIONS = {
     "table1": "the paper's Table 1 beside the estimates and CRBs of the first seed "
@@ -100,16 +103,12 @@ def validate(scenario):
         raise InputError(src, "simulation", "missing: a scenario needs a [simulation] table "
                          "(seed, samples, maneuvers)")
     sim = _table(src, doc, "simulation")
-    for key in ("maneuvers", "validation"):
-        if key in sim and (not isinstance(sim[key], list)
-                           or not all(isinstance(m, dict) for m in sim[key])):
-            raise InputError(src, f"simulation.{key}", "must be an array of tables")
     pars = _table(src, doc, "parameters")
     for name, spec in pars.items():
         if not isinstance(spec, dict) or "true" not in spec:
             raise InputError(src, f"parameters.{name}", "a scenario needs a 'true' value "
                              "for every parameter (the truth it simulates)")
-    truth = scenario.truth
+    truth = check_simulation(scenario)
     variants = _table(src, doc, "variants")
     for v in variants:
         if not isinstance(variants[v], dict):
@@ -118,6 +117,9 @@ def validate(scenario):
     bench = _table(src, doc, "bench")
     _positive_int(src, bench, "seeds", "bench.seeds")
     _positive_int(src, bench, "repeats", "bench.repeats")
+    for key, most in (("seeds", MAX_SEEDS), ("repeats", MAX_REPEATS)):
+        if key in bench and bench[key] > most:
+            raise InputError(src, f"bench.{key}", f"{bench[key]}: at most {most}")
     methods = bench.get("methods", list(PAPER_METHODS))
     if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
         raise InputError(src, "bench.methods", "must be an array of method names")
@@ -125,14 +127,21 @@ def validate(scenario):
     reg = registry()
     for m in methods:
         if m.split("/", 1)[0] not in reg:
-            raise InputError(src, "bench.methods", f"unknown method {m!r} (known: "
+            raise InputError(src, "bench.methods", f"unknown method {quote(m)} (known: "
                              f"{', '.join(sorted(reg))})")
     for v in scenario.variants:
+        own = bench_settings(scenario, v).get("methods", methods)
+        if not isinstance(own, list) or not all(isinstance(m, str) and m.split("/", 1)[0]
+                                                in reg for m in own):
+            raise InputError(src, f"variants.{v}.bench.methods", "must be an array of known "
+                             f"method names (known: {', '.join(sorted(reg))})")
         opts = _table(src, bench_settings(scenario, v), "options", "bench.options")
         for m in opts:
             base = m.split("/", 1)[0]
             if base not in reg:
                 raise InputError(src, f"bench.options.{m}", "not a known method")
+            if not isinstance(opts[m], dict):
+                raise InputError(src, f"bench.options.{m}", "must be a table of options")
             if reg[base].cls is None:
                 continue
             try:
@@ -147,14 +156,15 @@ def validate(scenario):
             if name not in truth.names:
                 raise InputError(src, f"bench.grid.{name}", "not a parameter")
             if (not isinstance(spec, list) or len(spec) != 3
-                    or not all(isinstance(x, (int, float)) for x in spec)
-                    or not spec[0] < spec[1] or int(spec[2]) < 2):
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                               and math.isfinite(x) for x in spec)
+                    or not spec[0] < spec[1] or not 2 <= int(spec[2]) <= 1000):
                 raise InputError(src, f"bench.grid.{name}", "must be [low, high, points] "
                                  "with low < high and points ≥ 2")
     outs = bench.get("validation_outputs", [])
     for o in outs if isinstance(outs, list) else [None]:
         if o not in truth.outputs:
-            raise InputError(src, "bench.validation_outputs", f"{o!r} is not an output")
+            raise InputError(src, "bench.validation_outputs", f"{quote(o)} is not an output")
     scenario.simulate()
     if sim.get("validation"):
         scenario.simulate(which="validation")
@@ -233,8 +243,8 @@ def report_spec(scenario):
     if not isinstance(sections, list):
         raise InputError(src, "bench.report.sections", "must be an array of section names")
     for s in sections:
-        if s not in SECTIONS:
-            raise InputError(src, "bench.report.sections", f"unknown section {s!r} (known: "
+        if not isinstance(s, str) or s not in SECTIONS:
+            raise InputError(src, "bench.report.sections", f"unknown section {quote(s)} (known: "
                              f"{', '.join(SECTIONS)})")
     names = [str(k) for k in doc.get("parameters", {})]
     known = read_claims()
@@ -245,16 +255,19 @@ def report_spec(scenario):
         if not isinstance(c, dict) or set(c) - {"claim", "variants"} or "claim" not in c:
             raise InputError(src, where, "must be a claim's text or a table "
                              "{ claim = \"…\", variants = [\"…\"] }")
-        if c["claim"] not in known:
+        if not isinstance(c["claim"], str) or c["claim"] not in known:
             raise InputError(src, where, f"no such row in reference/paper_claims.csv: "
-                             f"{c['claim']!r}")
+                             f"{quote(c['claim'])}")
         parsed = parse_claim(c["claim"])
         if parsed is None or not isinstance(known[c["claim"]], float):
             raise InputError(src, where, "not a CPU-ratio or iteration claim")
         variants = c.get("variants")
+        if variants is not None and (not isinstance(variants, list)
+                                     or not all(isinstance(v, str) for v in variants)):
+            raise InputError(src, f"{where}.variants", "must be a list of variant names")
         for v in variants or []:
             if v not in scenario.variants:
-                raise InputError(src, f"{where}.variants", f"unknown variant {v!r}")
+                raise InputError(src, f"{where}.variants", f"unknown variant {quote(v)}")
         claims.append({"claim": c["claim"], "value": known[c["claim"]],
                        "parsed": list(parsed), "variants": variants})
     titles, notes = (_table(src, rep, k, f"bench.report.{k}") for k in ("titles", "notes"))
@@ -266,7 +279,7 @@ def report_spec(scenario):
     fig2 = _table(src, rep, "fig2", "bench.report.fig2")
     param = fig2.get("parameter", names[0] if names else "")
     if param not in names:
-        raise InputError(src, "bench.report.fig2.parameter", f"{param!r} is not a parameter")
+        raise InputError(src, "bench.report.fig2.parameter", f"{quote(param)} is not a parameter")
     est = dict(_table(src, rep, "estimates", "bench.report.estimates"))
     for key, kind in (("digits", int), ("start", bool), ("columns", dict), ("key", str),
                       ("reference", str)):
@@ -283,7 +296,7 @@ def report_spec(scenario):
             path = REFERENCE / str(table["reference"])
             if not path.is_file():
                 raise InputError(src, f"bench.report.{where}.reference",
-                                 f"no file {table['reference']!r} in idbench/reference")
+                                 f"no file {quote(table['reference'])} in idbench/reference")
             with open(path) as fh:
                 head = next(csv.reader(fh), [])
             cols = list(table.get("columns", {})) + [table.get(k) for k in need]
@@ -291,7 +304,7 @@ def report_spec(scenario):
                 cols += ["mode", "kind"]
             for col in cols:
                 if col not in head:
-                    raise InputError(src, f"bench.report.{where}", f"column {col!r} not in "
+                    raise InputError(src, f"bench.report.{where}", f"column {quote(col)} not in "
                                      f"{table['reference']}")
     return {"name": scenario.name, "path": scenario.path,
             "description": doc.get("description", ""),
@@ -334,3 +347,152 @@ def paper_table1():
         return {(r["variant"], r["parameter"], r["method"]): (float(r["estimate"]),
                                                               float(r["crb"]))
                 for r in csv.DictReader(fh)}
+
+
+# -- the [simulation] table, checked field by field ---------------------------------------
+
+MAX_SAMPLES = 10_000_000      # samples per simulated maneuver
+MAX_MANEUVERS = 1000
+SIM_KEYS = {"seed", "samples", "initial_state", "unmeasured", "maneuvers", "validation"}
+MANEUVER_KEYS = {"name", "samples", "initial_state", "unmeasured", "weight", "inputs"}
+DESIGN_KEYS = {"zero": (), "step": (), "values": ("values",), "doublet": ("width",),
+               "3211": ("width",), "pulse": ("width",), "random-steps": ("width", "seed"),
+               "sweep": ("f0", "f1")}
+COMMON_DESIGN_KEYS = ("design", "amplitude", "start")
+
+
+def _int(src, where, value, low, high=None):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputError(src, where, f"must be an integer, got {quote(value)}")
+    if value < low or (high is not None and value > high):
+        bound = f"≥ {low}" if high is None else f"between {low} and {high}"
+        raise InputError(src, where, f"must be an integer {bound}, got {value}")
+    return value
+
+
+def _finite(src, where, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(src, where, f"must be a number, got {quote(value)}")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise InputError(src, where, "too large for a float") from None
+    if not math.isfinite(v):
+        raise InputError(src, where, f"must be finite, got {quote(value)}")
+    return v
+
+
+def _unknown(src, where, table, known):
+    extra = sorted(set(table) - set(known))
+    if extra:
+        raise InputError(src, f"{where}.{extra[0]}" if where else extra[0],
+                         f"unknown key (known: {', '.join(sorted(known))})")
+
+
+def _design(src, where, spec, N):
+    if not isinstance(spec, dict):
+        raise InputError(src, where, "must be a table { design = …, … }")
+    kind = spec.get("design")
+    if not isinstance(kind, str) or kind not in DESIGN_KEYS:
+        raise InputError(src, f"{where}.design", f"unknown input design {quote(kind)} (known: "
+                         f"{', '.join(DESIGN_KEYS)})" if "design" in spec else
+                         "missing (an input needs a 'design')")
+    _unknown(src, where, spec, COMMON_DESIGN_KEYS + DESIGN_KEYS[kind])
+    if "amplitude" in spec:
+        _finite(src, f"{where}.amplitude", spec["amplitude"])
+    if "start" in spec:
+        _int(src, f"{where}.start", spec["start"], 0, MAX_SAMPLES)   # cut at N
+    if "width" in spec:
+        _int(src, f"{where}.width", spec["width"], 1, MAX_SAMPLES)
+    if "seed" in spec:
+        _int(src, f"{where}.seed", spec["seed"], 0)
+    for key in ("f0", "f1"):
+        if key in spec:
+            _finite(src, f"{where}.{key}", spec[key])
+    if kind == "values":
+        vals = spec.get("values")
+        if not isinstance(vals, list) or len(vals) > MAX_SAMPLES:
+            raise InputError(src, f"{where}.values", "must be a list of numbers (at most "
+                             f"{MAX_SAMPLES})")
+        for i, v in enumerate(vals):
+            _finite(src, f"{where}.values[{i}]", v)
+
+
+def check_simulation(scenario):
+    """InputError (naming the file and the key) unless the [simulation] table can be
+    simulated: known keys only; ``seed`` an integer ≥ 0; ``samples`` an integer in
+    1 … :data:`MAX_SAMPLES`; ``initial_state`` n finite numbers; ``unmeasured`` sample
+    indices inside the record; maneuvers with distinct file-name ``name``s, a positive
+    finite ``weight`` and ``inputs`` naming recorded inputs with valid designs (known
+    ``design``, its own keys only, numbers finite, ``start`` inside the record, ``width``
+    ≥ 1). Returns the truth model."""
+    src, doc = scenario.path, scenario.doc
+    sim = doc.get("simulation", {})
+    if not isinstance(sim, dict):
+        raise InputError(src, "simulation", "must be a table")
+    truth = scenario.truth
+    recorded = set(measured_inputs(truth))
+    _unknown(src, "simulation", sim, SIM_KEYS)
+    if "seed" in sim:
+        _int(src, "simulation.seed", sim["seed"], 0)
+    N0 = _int(src, "simulation.samples", sim["samples"], 1, MAX_SAMPLES) \
+        if "samples" in sim else 100
+
+    def state(where, value):
+        if not isinstance(value, list) or len(value) != truth.n:
+            plural = "s" if truth.n != 1 else ""
+            raise InputError(src, where, f"must list {truth.n} number{plural} (one per state: "
+                             f"{', '.join(truth.states)}), got {quote(value)}")
+        for i, v in enumerate(value):
+            _finite(src, f"{where}[{i}]", v)
+
+    def unmeasured(where, value, N):
+        if not isinstance(value, list):
+            raise InputError(src, where, "must be a list of sample indices")
+        for i, k in enumerate(value):
+            _int(src, f"{where}[{i}]", k, 0, N - 1)
+
+    if "initial_state" in sim:
+        state("simulation.initial_state", sim["initial_state"])
+    for key in ("maneuvers", "validation"):
+        mans = sim.get(key, [])
+        if not isinstance(mans, list) or not all(isinstance(m, dict) for m in mans):
+            raise InputError(src, f"simulation.{key}", "must be an array of tables")
+        if len(mans) > MAX_MANEUVERS:
+            raise InputError(src, f"simulation.{key}", f"{len(mans)} maneuvers: at most "
+                             f"{MAX_MANEUVERS}")
+        names = set()
+        for j, spec in enumerate(mans):
+            where = f"simulation.{key}[{j}]"
+            _unknown(src, where, spec, MANEUVER_KEYS)
+            name = spec.get("name", f"maneuver{j + 1}")
+            if (not isinstance(name, str) or not name or name in (".", "..")
+                    or name.startswith(".") or any(c in name for c in "/\\\0")
+                    or not name.isprintable() or len(name) > 200):
+                raise InputError(src, f"{where}.name", "must be a file name stem (no '/', "
+                                 f"'\\', leading '.', control characters), got {quote(name)}")
+            if name in names:
+                raise InputError(src, f"{where}.name", f"{quote(name)} repeats (one CSV file "
+                                 "per maneuver)")
+            names.add(name)
+            N = _int(src, f"{where}.samples", spec["samples"], 1, MAX_SAMPLES) \
+                if "samples" in spec else N0
+            if "initial_state" in spec:
+                state(f"{where}.initial_state", spec["initial_state"])
+            if "unmeasured" in spec or "unmeasured" in sim:
+                fld = f"{where}.unmeasured" if "unmeasured" in spec else "simulation.unmeasured"
+                unmeasured(fld, spec.get("unmeasured", sim.get("unmeasured")), N)
+            if "weight" in spec and (_finite(src, f"{where}.weight", spec["weight"]) <= 0):
+                raise InputError(src, f"{where}.weight", "must be positive")
+            inputs = spec.get("inputs", {})
+            if not isinstance(inputs, dict):
+                raise InputError(src, f"{where}.inputs", "must be a table "
+                                 "{ INPUT = { design = …, … }, … }")
+            for name_u, design in inputs.items():
+                if name_u not in recorded:
+                    raise InputError(src, f"{where}.inputs.{name_u}", "not a recorded input "
+                                     f"of the model (inputs: {', '.join(sorted(recorded))})")
+                _design(src, f"{where}.inputs.{name_u}", design, N)
+    if not sim.get("maneuvers") and "unmeasured" in sim:
+        unmeasured("simulation.unmeasured", sim["unmeasured"], N0)
+    return truth

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .data import Dataset, make_maneuver, measured_inputs, model_inputs, prepare
-from .errors import InputError
-from .model import model_from_dict
+from .errors import InputError, quote
+from .model import model_from_dict, parse_toml
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenario files
 
@@ -26,7 +26,7 @@ def input_design(spec, N, where):
         raise InputError(where, "design", "an input needs a 'design'")
     kind = spec["design"]
     amp = float(spec.get("amplitude", 1.0))
-    start = int(spec.get("start", 0))
+    start = min(int(spec.get("start", 0)), N)   # a pattern past the record is cut
     u = np.zeros(N)
     if kind == "zero":
         return u
@@ -57,7 +57,7 @@ def input_design(spec, N, where):
         u[start:] = amp * np.sin(phase)
         return u
     else:
-        raise InputError(where, "design", f"unknown input design {kind!r}")
+        raise InputError(where, "design", f"unknown input design {quote(kind)}")
     k = start
     for length, sign in pattern:
         u[k:k + length] = sign * amp
@@ -101,9 +101,10 @@ class Scenario:
         or, with ``raw``, as recorded (what ``idbench simulate`` writes). A file in which
         no parameter has a ``true`` value (a fitted model file) simulates at the
         ``initial`` values."""
+        from .scenario import check_simulation
+        truth = check_simulation(self)      # every field checked before anything runs
         sim = self.doc.get("simulation", {})
         seed = int(sim.get("seed", 0) if seed is None else seed)
-        truth = self.truth
         theta = truth.theta_true
         if theta is None:
             if any(par.true is not None for par in truth.parameters):
@@ -168,14 +169,17 @@ def find_scenario(name):
     if not path.is_file():
         raise InputError(name, "", f"no such scenario (known: {', '.join(list_scenarios())})")
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise InputError(path, "", f"cannot read: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise InputError(path, "", "not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(path, "", f"TOML syntax: {exc}") from None
-    return Scenario(str(doc.get("name", path.stem)), str(path.resolve()), doc)
+    doc = parse_toml(path, text)
+    name = doc.get("name", path.stem)
+    if not isinstance(name, str) or not name.strip() or not name.isprintable():
+        raise InputError(path, "name", f"must be a non-empty one-line string, got "
+                         f"{quote(name)}")
+    return Scenario(name, str(path.resolve()), doc)
 
 
 def list_scenarios():
@@ -200,8 +204,27 @@ def toml_dumps(doc):
     return "\n".join(lines) + "\n"
 
 
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+", re.ASCII)
+
+
+def _string(v):
+    """A TOML basic string: backslash, quote and every control character escaped."""
+    out = []
+    for c in v:
+        if c == "\\" or c == '"':
+            out.append("\\" + c)
+        elif c in "\n\t\r":
+            out.append({"\n": "\\n", "\t": "\\t", "\r": "\\r"}[c])
+        elif ord(c) < 0x20 or ord(c) == 0x7F:
+            out.append(f"\\u{ord(c):04x}")
+        else:
+            out.append(c)
+    return '"' + "".join(out) + '"'
+
+
 def _key(k):
-    return k if k.replace("_", "").replace("-", "").isalnum() else f'"{k}"'
+    k = str(k)
+    return k if _BARE_KEY.fullmatch(k) else _string(k)
 
 
 def _value(v):
@@ -210,7 +233,7 @@ def _value(v):
     if isinstance(v, (int, float)):
         return repr(float(v)) if isinstance(v, float) else str(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return _string(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_value(x) for x in v) + "]"
     if isinstance(v, dict):
@@ -231,8 +254,6 @@ def model_document(scenario, variant=None):
 def fix_parameters(doc, keep):
     """A copy of a model document in which only the parameters ``keep`` stay free; every
     other parameter is replaced by its start value in the matrix entries (exactly)."""
-    import re
-
     from .expr import Expr
     doc = copy.deepcopy(doc)
     pars = doc["parameters"]

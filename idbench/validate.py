@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import EvaluationError, InputError
+from .errors import EvaluationError, InputError, quote
 
 LAGS = 20
 Z99 = 2.5758293035489004      # two-sided 99 % quantile of the standard normal
@@ -60,6 +60,8 @@ def read_fit(path, model):
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(path, "", f"not JSON: {exc.msg} (line {exc.lineno})") from None
+    except RecursionError:
+        raise InputError(path, "", "not a fit file: JSON nested too deep") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
         raise InputError(path, "parameters", "missing: a fit file is the JSON identify "
                          "--output writes (parameters → estimate)")
@@ -76,7 +78,7 @@ def read_fit(path, model):
         est = spec.get("estimate") if isinstance(spec, dict) else spec
         if isinstance(est, bool) or not isinstance(est, (int, float)) or not math.isfinite(est):
             raise InputError(path, f"parameters.{name}.estimate", f"must be a finite number, "
-                             f"got {est!r}")
+                             f"got {quote(est)}")
         theta.append(float(est))
     return np.array(theta)
 
@@ -291,6 +293,15 @@ def _stems(series):
         seen[base] = seen.get(base, 0) + 1
         out.append(base if seen[base] == 1 else f"{base}-{seen[base]}")
     return out
+
+
+def output_files(data_files):
+    """The names ``write_validation`` gives its files in DIR for these data files (a
+    maneuver is named by its file's stem): checked before anything is computed."""
+    stems = _stems([{"name": Path(f).stem} for f in data_files])
+    return ["validation.json", "validation.csv"] + [
+        name for stem in stems for name in (f"{stem}_signals.csv", f"{stem}_correlation.csv",
+                                            f"{stem}.png")]
 
 
 def write_validation(folder, model, doc, series):
