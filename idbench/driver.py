@@ -265,7 +265,7 @@ def damped_direction(M, g, free):
         try:
             d[free] = -spd_solve(Mf + lam * scale * np.eye(Mf.shape[0]), g[free])
             return d
-        except LinAlgError:
+        except (LinAlgError, ValueError):     # ValueError: a non-finite curvature
             continue
     d[free] = -g[free] / scale
     return d
@@ -336,7 +336,10 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
     trace = [Iteration(0, point.cost, point.x[:p].copy(), point.gradient[:p].copy())]
     it, converged = 0, False
     message = f"reached max_iter = {max_iter}"
-    d = objective.direction(point, lo, hi)
+    d = safely(objective.direction, point, lo, hi)
+    if d is None or not np.all(np.isfinite(d)):
+        return Run(point, point.x, False, 0, trace, "no step can be computed at the start "
+                   "values (curvature not finite)", gradient_passes)
     while it < max_iter:
         predicted = objective.predicted(point, d)
         alpha = min(1.0, max_step(point.x[:p], d[:p], lo[:p], hi[:p]))
@@ -366,7 +369,11 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             message = f"gradient cannot be computed at iteration {it + 1}: {exc}"
             break
         it += 1
-        d_new = objective.direction(new, lo, hi)
+        d_new = safely(objective.direction, new, lo, hi)
+        if d_new is None or not np.all(np.isfinite(d_new)):
+            trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
+            point, message = new, "no step can be computed (curvature not finite)"
+            break
         trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
         done = stop != "optimal" or optimality(
             new.curvature, new.gradient, held_at_bounds(new.x, new.gradient, lo, hi))[1] \
@@ -455,6 +462,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     p = objective.p
 
     def entry(i, f, x, g):      # the trace holds θ (extras such as initial states left out)
+        g = np.full(x.size, np.nan) if g is None else g
         return Iteration(i, f, x[:p].copy(), g[:p].copy())
 
     qn = quasi_newton(evaluate, x0, max_iter, tol if stop == "paper" or tol is not None

@@ -31,7 +31,8 @@ def cli_json(capsys, *argv):
 
 
 def without_cpu(doc):
-    return {k: v for k, v in doc.items() if k != "cpu_seconds"}
+    return {k: v for k, v in doc.items()      # timings differ from run to run
+            if k not in ("cpu_seconds", "compile_seconds", "compiled_kernels")}
 
 
 def test_import_is_cheap():

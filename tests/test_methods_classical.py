@@ -310,7 +310,7 @@ def test_output_error_agrees_with_filter_error_ml_at_tiny_q():
     if entry is None or entry.cls is None:
         pytest.skip("filter-error-ml is not available")
     model, data = oe_case()
-    oe, _ = fit("output-error", model, data, tol=1e-14)
+    oe, _ = fit("output-error", model, data, tol=1e-14, crb="model")   # both assume R
     ml, _ = fit("filter-error-ml", model, data, tol=1e-14)
     np.testing.assert_allclose(ml.estimates, oe.estimates, rtol=0, atol=1e-6)
     np.testing.assert_allclose(ml.crb, oe.crb, rtol=1e-4)
@@ -319,7 +319,7 @@ def test_output_error_agrees_with_filter_error_ml_at_tiny_q():
 def test_output_error_crb_is_the_gauss_newton_information_of_the_simulation():
     model, data = oe_case()
     man = data.maneuvers[0]
-    res, _ = fit("output-error", model, data, tol=1e-14)
+    res, _ = fit("output-error", model, data, tol=1e-14, crb="model")
 
     def outputs(t):
         s = model.system(t)

@@ -163,7 +163,7 @@ def test_gauss_newton_template_is_a_working_method_that_agrees_with_output_error
                .splitlines()) < 120
     res = check_contract(cls(), cls.name)
     oe = get_method("output-error")
-    ref = oe.fit(scalar_problem(), oe.parse_options({}))
+    ref = oe.fit(scalar_problem(), oe.parse_options({"crb": "model"}))   # the same R assumed
     assert res.converged and ref.converged
     assert np.all(np.abs(res.estimates - ref.estimates) < 1e-3 * ref.crb)
     np.testing.assert_allclose(res.crb, ref.crb, rtol=1e-6)

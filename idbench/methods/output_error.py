@@ -23,7 +23,9 @@ curvature M = Σ ∂ŷᵀR̃∂ŷ (+ Θ⁻¹, + P_0⁻¹ on the x_0 block; docs/
 R̄ → R); the shared ``gauss-newton`` driver (idbench.driver) steps Δ = −M⁻¹∇J inside the bounds,
 halves the step while J does not fall, stops by idbench.optimize.converged_by (the paper's
 four digits when ``tol`` is None, the predicted decrease −(∇JᵀΔ + ½ΔᵀMΔ) = ½∇JᵀM⁻¹∇J as
-guard) and reports CRB = sqrt(diag(M⁻¹)) at the final θ.
+guard) and reports CRB = sqrt(diag(M⁻¹)) at the final θ, with the data part of M divided
+by the residual variance ratio s = 2J_data/(number of measurements): the residual
+covariance estimated as R̂ = s·R, not assumed (a wrong R no longer shrinks the CRBs).
 
 ``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (its
 sensitivities run on that maneuver only); a proper P_0 adds ½(x_0−x̄_0)ᵀP_0⁻¹(x_0−x̄_0)
@@ -182,6 +184,25 @@ class OutputErrorObjective(Objective):
     def initial_states(self, point):
         return tuple(self.x0(point.x, j) for j in range(len(self.mans)))
 
+    def final_curvature(self, point):
+        """The CRB's information with the residual covariance estimated, not assumed: the
+        data part of M divided by s = 2J_data / Σ_j α_j m_j (R̂ = s·R, m_j the scalar
+        measurements): the model's R sets only the relative weights of the outputs."""
+        pr = self.problem
+        if self.options.get("crb") == "model":
+            return point.curvature
+        Jx, _, Mx = self.x0_term(point.x)
+        M_prior = Mx.copy()
+        M_prior[:self.p, :self.p] += np.diag(pr.prior_weight)
+        count = sum(a * float(np.count_nonzero(man.mask))
+                    for man, a in zip(self.mans, self.alphas))
+        s = 2.0 * (point.cost - pr.prior_term(point.x[:self.p])[0] - Jx) / max(count, 1.0)
+        if not s > 0:
+            return point.curvature
+        self.note = (f"; CRB with the residual covariance estimated: R̂ = {s:.3g}·R (the "
+                     "model's R sets the relative output weights)")
+        return (point.curvature - M_prior) / s + M_prior
+
 
 class OutputError(Method):
     name = "output-error"
@@ -191,6 +212,8 @@ class OutputError(Method):
     options = {
         "estimate_initial_state": Option(bool, False, "estimate each maneuver's x0 as n "
                                          "extra parameters (else x0 = the model's mean)"),
+        "crb": Option(str, "residual", "CRB with the residual covariance estimated (R̂ = s·R) "
+                      "or with the model's R assumed", ("residual", "model")),
     }
 
     def objective(self, problem, options):

@@ -155,7 +155,8 @@ class StatsmodelsObjective(Objective):
         """(Σ_j α_j I_j + Θ⁻¹)⁻¹ with each maneuver's information from statsmodels."""
         info = np.diag(self.problem.prior_weight).astype(float)
         for mod, alpha in zip(self.mods, self.weights):
-            res = mod.smooth(theta, cov_type=cov_type, cov_kwds=cov_kwds)
+            # a fresh cov_kwds per call: statsmodels keeps state in the dict it is given
+            res = mod.smooth(theta, cov_type=cov_type, cov_kwds=dict(cov_kwds))
             info += alpha * np.linalg.pinv(np.asarray(res.cov_params(), dtype=float))
         try:
             return np.linalg.inv(0.5 * (info + info.T))
