@@ -164,7 +164,8 @@ def _table1(res, spec):
     for _, r in t1.iterrows():
         rel = r.crb / r.paper_crb - 1 if r.paper_crb else math.nan
         rows.append([r.variant, r.parameter, r.method, _fmt(r.estimate), _fmt(r.paper_estimate),
-                     _fmt(r.crb), _fmt(r.paper_crb), f"{100 * rel:+.1f} %"])
+                     _fmt(r.crb), _fmt(r.paper_crb),
+                     f"{100 * rel:+.1f} %" if math.isfinite(rel) else "–"])
     return [_title(spec, "table1"), "",
             "The paper's noise realization is not available: estimates differ by the "
             "realization, CRBs should not (goal: within 15 % of the paper's).", "",
@@ -571,8 +572,12 @@ def _iterations_section(res, specs):
             for _, r in first.iterrows()]
     conv = runs.groupby(["scenario", "variant", "method"]).converged.mean()
     return ["## Iterations to convergence (first seed)", "",
-            "Convergence: J unchanged in four significant digits between iterations (the "
-            "paper's rule), unless a scenario sets `tol` in [bench.options].", "",
+            "Convergence as each method's `stop` option says (docs/methods.md §2): the "
+            "paper's methods in the reproduction stop by the paper's rule (`stop=paper`: J "
+            "unchanged in four significant digits, or a scenario's `tol`); the others "
+            "(`stop=optimal`) when the remaining Newton step is below 1e-3 CRB, judged with "
+            "the exact curvature. *passes per gradient*: the measured passes of the first "
+            "cost-and-gradient evaluation.", "",
             _table(["scenario", "variant", "method", "iterations", "paper", "converged",
                     "J", "passes per gradient"], rows), "",
             "Fraction of runs converged: " + ", ".join(

@@ -266,17 +266,6 @@ def test_save_model_errors_write_nothing(capsys, tmp_path):
     assert code == 2 and not (tmp_path / "fitted.toml").exists()
 
 
-def _same_csv(a, b):
-    """The same columns and numbers (the time column t_k = k·dt to 1e-12: simulate writes
-    it exactly, the committed example files have it rounded to 6 digits)."""
-    import csv
-    rows = [list(csv.reader(open(p))) for p in (a, b)]
-    assert rows[0][0] == rows[1][0] and len(rows[0]) == len(rows[1])
-    for ra, rb in zip(rows[0][1:], rows[1][1:]):
-        assert float(ra[0]) == pytest.approx(float(rb[0]), abs=1e-12)
-        assert ra[1:] == rb[1:]
-
-
 def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
     """identify a scenario file with --save-model; simulate the fitted file (its
     [simulation] and true values kept: the same data); identify the written model.toml:
@@ -298,7 +287,7 @@ def test_save_model_simulate_identify_round_trip(capsys, tmp_path):
     assert doc["delay"] == {"u": 3} and doc["data"]["offsets"] == {"pos_m": "c1", "vel_m": "c2"}
     code, _, err = run(capsys, "simulate", fitted, "--output", tmp_path / "sim")
     assert code == 0, err
-    _same_csv(tmp_path / "sim" / "id_3211.csv", data)
+    assert (tmp_path / "sim" / "id_3211.csv").read_text() == data.read_text()
     assert "[fit]" not in (tmp_path / "sim" / "model.toml").read_text()
     code, out, err = run(capsys, "identify", tmp_path / "sim" / "model.toml",
                          tmp_path / "sim" / "id_3211.csv", *opts)
@@ -328,3 +317,19 @@ def test_a_second_run_compiles_nothing_and_compilation_is_reported_apart():
     assert runs[1]["compiled_kernels"] == 0
     for out in runs:
         assert out["compile_seconds"] >= 0.0 and out["cpu_seconds"] >= 0.0
+
+
+def test_readme_quick_start_shows_the_real_output(capsys):
+    """README's quick-start JSON is what the command prints (its first lines; numbers to
+    1e-9 relative, so that the last digits of the machine may differ)."""
+    import re
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    block = readme.split("## Quick start", 1)[1].split("```json", 1)[1].split("```", 1)[0]
+    shown = [line for line in block.strip("\n").splitlines() if line.strip() != "…"]
+    assert main(["identify", str(EXAMPLE / "model.toml"), str(EXAMPLE / "doublet.csv")]) == 0
+    printed = capsys.readouterr().out.splitlines()[:len(shown)]
+    number = re.compile(r"-?\d+\.\d+(?:e-?\d+)?")
+    for want, got in zip(shown, printed):
+        assert number.sub("#", want) == number.sub("#", got), (want, got)
+        for a, b in zip(number.findall(want), number.findall(got)):
+            assert float(a) == pytest.approx(float(b), rel=1e-9), (want, got)
