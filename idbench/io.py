@@ -198,3 +198,24 @@ def check_output_dir(path, option, files=(), inputs=(), patterns=()):
         raise InputError("option", option, f"{text}: {ancestor} is not a directory")
     _probe(ancestor, option, text)
     return path
+
+
+def save_figure(fig, path, dpi=110):
+    """fig as PNG at path, through a temporary file and a rename; the figure is closed."""
+    import os
+    import tempfile
+
+    import matplotlib.pyplot as plt
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)

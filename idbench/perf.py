@@ -36,7 +36,7 @@ from numba import njit
 
 from . import timing
 from .data import Dataset, Maneuver, make_maneuver
-from .io import atomic_write, write_table
+from .io import atomic_write, save_figure, write_table
 from .method import get_method
 from .model import model_from_dict
 from .problem import Problem
@@ -504,8 +504,7 @@ def _figure(path, rows, peak):
     fig.suptitle("Time per cost + gradient vs record length (one core; hollow = extrapolated)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, Path(path), dpi=110)
 
 
 def _pick(rows, impl, label, N):

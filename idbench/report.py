@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .io import atomic_write, read_json
+from .io import atomic_write, read_json, save_figure
 from .scenario import MANIFEST, REFERENCE, SECTIONS, iteration_claims
 
 SHORT = {"smoothing-id": "SI", "filter-error-ml": "ML", "augmented-smoother": "NL"}
@@ -382,8 +382,7 @@ def _validation(res, spec):
     fig.suptitle(f"{title} ({spec['name']}, {variant})", fontsize=10)
     fig.tight_layout()
     name = res.figure_file("validation", spec["name"])
-    fig.savefig(res.folder / name, dpi=100)
-    plt.close(fig)
+    save_figure(fig, res.folder / name, dpi=100)
     err = []
     data = vv[vv.model == "data"].value.values
     for lab, g in vv[vv.model != "data"].groupby("model", sort=False):
@@ -454,8 +453,7 @@ def _fig1(res, spec):
     fig.suptitle(f"{title}, {variant} (angle of −∇J from the {px} axis; dot: the start)")
     fig.tight_layout()
     name = res.figure_file("fig1", spec["name"])
-    fig.savefig(res.folder / name, dpi=110)
-    plt.close(fig)
+    save_figure(fig, res.folder / name, dpi=110)
     return [_title(spec, "fig1"), "", f"![{name}]({name})", ""] + _note(spec, "fig1")
 
 
@@ -500,8 +498,7 @@ def _fig2(res, spec):
     fig.suptitle(f"{title} — {spec['name']}, {variant}, seed {seed}")
     fig.tight_layout()
     name = res.figure_file("fig2", spec["name"])
-    fig.savefig(res.folder / name, dpi=110)
-    plt.close(fig)
+    save_figure(fig, res.folder / name, dpi=110)
     return [_title(spec, "fig2"), "", f"![{name}]({name})", ""] + _note(spec, "fig2")
 
 
@@ -623,8 +620,7 @@ def _scaling_section(res):
                 f"{SHORT.get(m, m)}/SI" for m in piv.columns if m != "smoothing-id"]
             out += [_table(head, rows), ""]
     fig.tight_layout()
-    fig.savefig(res.folder / "scaling.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, res.folder / "scaling.png", dpi=110)
     return out + ["![scaling.png](scaling.png)", ""]
 
 
@@ -668,8 +664,7 @@ def _consistency_section(res):
         ax.set_title(f"{par}: mean error ± s.e., in CRB units (±1 dashed)")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(res.folder / "consistency.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, res.folder / "consistency.png", dpi=110)
     return out + ["![consistency.png](consistency.png)", ""]
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import EvaluationError, InputError, quote
+from .io import save_figure
 
 LAGS = 20
 Z99 = 2.5758293035489004      # two-sided 99 % quantile of the standard normal
@@ -438,22 +439,3 @@ def figure(path, model, ser, entry):
     save_figure(fig, Path(path))
 
 
-def save_figure(fig, path, dpi=110):
-    """fig as PNG at path, through a temporary file and a rename; the figure is closed."""
-    import os
-    import tempfile
-
-    import matplotlib.pyplot as plt
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)

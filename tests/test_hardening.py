@@ -482,7 +482,8 @@ def _scalar_doc(**edits):
     return doc
 
 
-@pytest.mark.parametrize("method", ["smoothing-id", "output-error"])
+@pytest.mark.parametrize("method", ["smoothing-id", "output-error", "smoothing-ml",
+                                    "filter-error-ml", "statsmodels-ml"])
 def test_expression_singular_on_a_bound_is_a_rejected_trial_point(capsys, tmp_path,
                                                                   monkeypatch, method):
     """h + 0.001·a/(0.85 − a) with upper = 0.85 on a: the searches try a = 0.85, where the

@@ -1,27 +1,20 @@
-"""Exact maximum likelihood with statsmodels' state-space models (a peer of filter-error-ml;
-docs/methods.md §13).
+"""Exact maximum likelihood with statsmodels' state-space models (docs/methods.md §13).
 
 The model file is mapped onto statsmodels' linear Gaussian state space (``MLEModel``),
 
     x_{t+1} = T x_t + c_t + R η_t,   η_t ~ N(0, Q)      T = Φ(θ), R = Γw(θ), c_t = Γu(θ) u_t
     y_t     = Z x_t + d_t + ε_t,     ε_t ~ N(0, R)      Z = H(θ), d_t = D(θ) u_t
 
-(docs/methods.md §1; continuous time through the zero-order hold of ``model.system(θ)``).
-The inputs enter through the time-varying ``state_intercept`` and ``obs_intercept``; missing
-measurements are NaN (skipped per channel, as idbench does); x̄_0, P_0 are a known
-initialization (P_0 = 0 for a known x_0), a diffuse P_0 statsmodels' exact diffuse one.
+(docs/methods.md §1; continuous time through the zero-order hold). Inputs enter through the
+time-varying intercepts; missing measurements are NaN (per channel); x̄_0, P_0 a known
+initialization (a diffuse P_0: statsmodels' exact diffuse one).
 
-Objective (:class:`StatsmodelsObjective`, so ``evaluate`` is the generic one): J(θ) =
-½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j(−ln L_j(θ) − ½M_j ln 2π), M_j the scalar measurements — the
-exact likelihood on the scale of filter-error-ml's ``steady_state=false`` cost, so both
-report the same J — and ∇J by statsmodels' score (forward differences of the loglike; no
-complex step: idbench's expressions are real). Fit: statsmodels' own optimizer,
-``MLEModel.fit`` (L-BFGS-B) for one maneuver of weight 1 without θ prior, else scipy's
-L-BFGS-B on J; the result by ``idbench.driver.build_result``. CRB from statsmodels'
-covariance: ``crb=hessian`` (default) the inverse numerical Hessian (``cov_type='approx'``)
-or ``crb=opg`` (outer product of gradients). Passes: ``filter`` += 1 per loglike call (one
-Kalman filter through one maneuver); one cost and gradient: p + 2 per maneuver (measured).
-The trace holds J and θ after every optimizer iteration (gradients at start and end).
+Objective (:class:`StatsmodelsObjective`): J(θ) = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j(−ln L_j(θ)
+− ½M_j ln 2π) (M_j scalar measurements: filter-error-ml's scale), ∇J by statsmodels' score
+(forward differences). Fit: ``MLEModel.fit`` (L-BFGS-B) for one maneuver of weight 1
+without prior, else scipy's L-BFGS-B on J. CRB from statsmodels' covariance (``crb=hessian``:
+numerical Hessian; ``opg``), the maneuvers' information summed. Passes: ``filter`` += 1 per
+loglike call; one cost and gradient: p + 2 per maneuver (measured).
 """
 from __future__ import annotations
 
@@ -34,7 +27,7 @@ import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
                             build_result, judge)
-from idbench.errors import InputError
+from idbench.errors import EvaluationError, InputError
 from idbench.method import Method, Option
 from idbench.result import Iteration
 
@@ -42,11 +35,17 @@ LN2PI = math.log(2.0 * math.pi)
 FAILURES = (InputError, ObjectiveError) + NUMERICAL_FAILURES
 
 
-def _counted(method):
-    """``method`` of a statsmodels model that counts one ``filter`` pass per call."""
+def _counted(method, rejected=None):
+    """``method`` counting one ``filter`` pass per call; ``rejected``: its value where the
+    model cannot be evaluated (a rejected trial point, not the end of the fit)."""
     def call(self, params, *args, **kwargs):
         self.idb_passes["filter"] += 1
-        return method(self, params, *args, **kwargs)
+        try:
+            return method(self, params, *args, **kwargs)
+        except EvaluationError:
+            if rejected is None:
+                raise
+            return rejected
     return call
 
 
@@ -89,8 +88,9 @@ def _state_space_class():
             return params
 
         # one ``filter`` pass per call of these (each is a Kalman-filter pass)
-        loglike, loglikeobs, filter, smooth = (_counted(getattr(MLEModel, name)) for name in
-                                               ("loglike", "loglikeobs", "filter", "smooth"))
+        loglike = _counted(MLEModel.loglike, rejected=-np.inf)
+        loglikeobs, filter, smooth = (_counted(getattr(MLEModel, name)) for name in
+                                      ("loglikeobs", "filter", "smooth"))
 
         def cost(self, params):
             """−ln L − ½ M ln 2π: the exact-likelihood cost on filter-error-ml's scale."""
