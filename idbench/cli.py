@@ -10,7 +10,7 @@ from .errors import InputError, one_line, quote
 
 
 class _Parser(argparse.ArgumentParser):
-    """One line on error, exit 2 (CONTRACT §3); an epilog computed only when help is shown
+    """One line on error, exit 2 (docs/cli.md); an epilog computed only when help is shown
     (``lazy_epilog``: the method list imports the methods); a raw description wrapped."""
     lazy_epilog = None
 

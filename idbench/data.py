@@ -1,4 +1,4 @@
-"""Data files (CONTRACT §2): one CSV per maneuver, and the multi-maneuver Dataset."""
+"""Data files (docs/data-files.md): one CSV per maneuver, and the multi-maneuver Dataset."""
 from __future__ import annotations
 
 import csv
@@ -387,7 +387,7 @@ def exact_times(t0, dt, N):
 
 
 def write_csv(path, model, maneuver, dt=None):
-    """Write a maneuver as CONTRACT §2: a ``time`` column t_k = t_0 + k·dt (exact,
+    """Write a maneuver as docs/data-files.md: a ``time`` column t_k = t_0 + k·dt (exact,
     :func:`exact_times`), the inputs, the outputs in round-trip precision (``repr``),
     missing cells empty, names quoted where they need it (the csv module) — what
     :func:`read_csv` reads back exactly."""

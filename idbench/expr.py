@@ -1,4 +1,4 @@
-"""Safe arithmetic expressions for matrix entries (CONTRACT §1).
+"""Safe arithmetic expressions for matrix entries (docs/model-files.md).
 
 Grammar (no eval, no attribute access, no calls)::
 

@@ -121,7 +121,8 @@ def _estimate_rbar(setup, recs):
 
 
 def filter_pass(problem, setup, phi):
-    """One filter pass per maneuver at φ = [θ; x_0s]: the innovations and J_T (MATH §3)."""
+    """One filter pass per maneuver at φ = [θ; x_0s]: the innovations and J_T
+    (docs/methods.md §3)."""
     st, model = setup.st, setup.model
     theta = phi[:setup.p]
     x0s = setup.x0s(phi)
@@ -285,7 +286,7 @@ def sensitivities(problem, setup, nom, want_info=True):
                     M_loc += Aw @ Aw.T
         problem.passes["sensitivity"] += Pj
         if st.steady and not st.estimated:
-            # ∂R̄ terms of the exact gradient and ½N tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) (MATH §3)
+            # ∂R̄ terms of the exact gradient and ½N tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) (docs/methods.md §3)
             r, counts, Rt = rec["r"], rec["counts"], rec["Rt"]
             Sr = np.zeros((npat, m, m))
             for k in range(npat):

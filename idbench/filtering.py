@@ -1,4 +1,5 @@
-"""Filter-error kernels (MATH §3): Kalman filters in predictor form and their sensitivities.
+"""Filter-error kernels (docs/methods.md §3): Kalman filters in predictor form and their
+sensitivities.
 
 Compiled loops in numba (``cache=True``), same conventions as :mod:`idbench.kernels`: time
 axis first, matrices time invariant within a maneuver, missing cells of z hold 0, channels
@@ -7,7 +8,7 @@ in their own positions (a missing channel's innovation and covariance rows are 0
 Two filters:
 
 * **steady state** — P from the DARE  P = ΦPΦᵀ − ΦPHᵀR̄⁻¹HPΦᵀ + ΓwQΓwᵀ,  R̄ = HPHᵀ + R,
-  K = PHᵀR̄⁻¹ (MATH §3). At a sample where only the outputs s are present the gain is
+  K = PHᵀR̄⁻¹ (docs/methods.md §3). At a sample where only the outputs s are present the gain is
   K_s = PH_sᵀR̄_ss⁻¹ with the same steady P (per channel; P is not re-propagated);
 * **time varying** — from (x̄_0, P_0), per-channel updates in Joseph form, exact likelihood
   ½Σ(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|).
@@ -68,12 +69,12 @@ def _ltsolve(L, n, b):
             b[i, c] = s / L[i, i]
 
 
-# -- steady-state filter (MATH §3, predictor form) ----------------------------------------
+# -- steady-state filter (docs/methods.md §3, predictor form) --------------------------------------
 
 
 @njit(cache=True)
 def steady_filter(Phi, Gu, H, D, K, masks, pat, u, z, k0, k1, x, xbar, xhat, nu):
-    """Steady-state filter on samples k0..k1-1 (MATH §3):
+    """Steady-state filter on samples k0..k1-1 (docs/methods.md §3):
 
         ν_k = z_k − Hx̄_k − Du_k (present channels) ;  x̂_k = x̄_k + K_p ν_k ;
         x̄_{k+1} = Φx̂_k + Γu u_k
@@ -126,7 +127,7 @@ def steady_filter(Phi, Gu, H, D, K, masks, pat, u, z, k0, k1, x, xbar, xhat, nu)
 @njit(cache=True)
 def steady_sensitivity(Phi, H, K, masks, pat, dPhi, dGu, dH, dD, dK, u, xbar, xhat, nu,
                        k0, k1, dx, de):
-    """Sensitivity filter of one parameter for the steady-state filter (MATH §3):
+    """Sensitivity filter of one parameter for the steady-state filter (docs/methods.md §3):
 
         ∂ν_k = −∂H x̄_k − H∂x̄_k − ∂D u_k ;  ∂x̂_k = ∂x̄_k + ∂K_p ν_k + K_p ∂ν_k ;
         ∂x̄_{k+1} = Φ∂x̂_k + ∂Φ x̂_k + ∂Γu u_k
@@ -332,7 +333,7 @@ def tv_sensitivity(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dGw, dH, dD, dcov, mask, 
         ∂P_u = ∂P − ∂K H_sP − PH_sᵀ∂Kᵀ − K∂ΣKᵀ ;
         ∂x̄' = ∂Φx̂ + Φ∂x̂ + ∂Γu u ;  ∂P' = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ + Φ∂P_uΦᵀ + ∂(ΓwQΓwᵀ)
 
-    (the derivative of MATH §3's steady relations without the limit). ``dcov`` False: the
+    (the derivative of docs/methods.md §3's steady relations without the limit). ``dcov`` False: the
     parameter moves no covariance (∂Φ = ∂Γw = ∂H = 0), so ∂P, ∂Σ, ∂K vanish and are
     skipped. Writes ∂e, ∂Σ at k − k0 in channel positions. Returns False if Σ is not PD.
     """
@@ -560,12 +561,13 @@ def whiten_tv(mask, e, S, de, dS, k0, eps, A):
     return g
 
 
-# -- Python side: steady-state gains and their derivatives (MATH §3) -----------------------
+# -- Python side: steady-state gains and their derivatives (docs/methods.md §3) --------------------
 
 
 @dataclass(frozen=True)
 class SteadyState:
-    """Steady-state predictor-form filter (MATH §3): a-priori P, a-posteriori P_u = (I−KH)P,
+    """Steady-state predictor-form filter (docs/methods.md §3): a-priori P, a-posteriori
+    P_u = (I−KH)P,
     gain K = PHᵀR̄⁻¹, innovation covariance R̄ = HPHᵀ + R, A_f = Φ(I − KH)."""
     P: np.ndarray
     Pu: np.ndarray
@@ -603,7 +605,7 @@ def steady_gains(system):
 
 
 def steady_derivatives(ss, system, jac):
-    """∂P_i from the discrete Lyapunov equation ∂P = A_f∂PA_fᵀ + C_i (MATH §3), with
+    """∂P_i from the discrete Lyapunov equation ∂P = A_f∂PA_fᵀ + C_i (docs/methods.md §3), with
 
         C = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ − Φ(P_u∂HᵀKᵀ + K∂HP_u)Φᵀ + ∂(ΓwQΓwᵀ)     (∂R = 0: R is known)
 
@@ -632,7 +634,7 @@ def steady_derivatives(ss, system, jac):
 def pattern_gains(ss, H, masks, dP=None, dH=None, dRbar=None):
     """Gains of each measurement pattern with the steady P: K_s = PH_sᵀR̄_ss⁻¹ embedded
     (n, m), zero columns where missing. With derivatives (∂P, ∂H, ∂R̄ for p parameters) also
-    ∂K_s = (∂PH_sᵀ + P∂H_sᵀ − K_s∂R̄_ss)R̄_ss⁻¹ (MATH §3) and ∂R̄_ss embedded.
+    ∂K_s = (∂PH_sᵀ + P∂H_sᵀ − K_s∂R̄_ss)R̄_ss⁻¹ (docs/methods.md §3) and ∂R̄_ss embedded.
     Returns K (P, n, m) or (K, ∂K (p, P, n, m), ∂R̄ (p, P, m, m))."""
     n, m = H.shape[1], H.shape[0]
     npat = masks.shape[0]

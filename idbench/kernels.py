@@ -1,4 +1,4 @@
-"""Compiled loop kernels: the one engine every method runs on (DESIGN.md "Speed").
+"""Compiled loop kernels: the one engine every method runs on (docs/methods.md §15).
 
 Explicit loops in numba (``cache=True``). Conventions: time axis first; matrices
 time-invariant within a maneuver; measurement patterns (which outputs are present at a
@@ -210,7 +210,7 @@ def covariance_predict(Phi, P, GQG, T, out):
             out[j, i] = s
 
 
-# -- backward information filter (MATH §2) ----------------------------------------------
+# -- backward information filter (docs/methods.md §2) ----------------------------------------------
 
 
 @njit(cache=True)
@@ -297,7 +297,7 @@ def _frozen_maps(Phi, Gu, Gw, KB, S, F, FSGu):
 
 @njit(cache=True)
 def backward_information(dyn, info, rec, gains, freeze_tol):
-    """Backward information filter of MATH §2 for k = N−1 … 0.
+    """Backward information filter of docs/methods.md §2 for k = N−1 … 0.
 
     Exact and time varying: C = Q⁻¹ + ΓwᵀS_{k|k}Γw, K_B(k−1) = C⁻¹ΓwᵀS_{k|k},
     w_B(k−1) = C⁻¹Γwᵀy_{k|k}, S_{k−1|k} = Φᵀ(S − SΓw K_B)Φ, y_{k−1|k} as :func:`_y_downdate`.
@@ -446,7 +446,7 @@ def backward_information(dyn, info, rec, gains, freeze_tol):
 
 @njit(cache=True)
 def forward_smoother(dyn, meas, rec, gains, x0, out):
-    """Forward smoother and multipliers, MATH §2.
+    """Forward smoother and multipliers, docs/methods.md §2.
 
     ŵ_k = w_B(k) - K_B(k)(Φx̂_k + Γu u_k);  x̂_{k+1} = Φx̂_k + Γu u_k + Γw ŵ_k;
     r_k = R̃_p ν̂_k;  λ_k = Φᵀλ_{k+1} - Hᵀ r_k (λ_N = 0).  K_B(k) is KB[slot[k]], or the
@@ -695,7 +695,7 @@ def _chol_solve_rows(L, q, B):
 
 @njit(cache=True)
 def _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KBs, wBs, Kw, SG, C, M, T, v, yp, gy):
-    """One exact step k → k−1 of MATH §2, in place:
+    """One exact step k → k−1 of docs/methods.md §2, in place:
 
         C = Q⁻¹ + ΓwᵀSΓw (Cholesky);  K_B = C⁻¹ΓwᵀS → KBs;  w_B = C⁻¹Γwᵀy → wBs;
         y ← Φᵀ(I − ΓwK_B)ᵀ(y − SΓu u_{k−1});  S ← Φᵀ(S − SΓwK_B)Φ (symmetrized).
@@ -793,7 +793,7 @@ def _add_increment(L, D, p, z, u, k, e, y):
 
 @njit(cache=True)
 def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk):
-    """Backward information filter of MATH §2, time-invariant matrices, k = N−1 … 0.
+    """Backward information filter of docs/methods.md §2, time-invariant matrices, k = N−1 … 0.
 
     Exact steps as :func:`_exact_downdate`, gains in KB[slot[k]], w_B(k) in wB[slot[k]];
     the increment y += L_p(z_k − D u_k), S += W_p of a measured sample. With
@@ -982,7 +982,7 @@ WEIGHT_PER_PATTERN = 2    # samples differ in their measured outputs: R̃ = Rt[p
 
 @njit(cache=True)
 def forward_states(dyn, meas, rec, gains, rows, maps, x0, chunk, out):
-    """Forward smoother, MATH §2, chunk by chunk: the recursion, then BLAS per chunk:
+    """Forward smoother, docs/methods.md §2, chunk by chunk: the recursion, then BLAS per chunk:
 
         x̂_{k+1} = A_s x̂_k + g_k on frozen steps (slot[k] = −1),  A_s = (I − ΓwK_B)Φ,
                   g_k = (I − ΓwK_B)Γu u_k + ΓwK_w y_{k+1|k+1};
@@ -1109,7 +1109,7 @@ def multipliers_gradient(dyn, meas, rec, rows, Wmap, chunk, out, G):
         ŵ_k = −QΓwᵀλ_{k+1}                (``Wmap`` = −ΓwQ, one product per chunk);
         G = Σ_k [λ_{k+1}; r_k][x̂_k; u_k; ŵ_k]ᵀ   (λ_N = 0, ŵ_{N−1} = 0; the chunk is packed
                                              once and multiplied once: every gradient
-                                             matrix of MATH §2 is a block of G).
+                                             matrix of docs/methods.md §2 is a block of G).
 
     The anchors keep the adjoint recursion, unstable backwards when Φ is (|eig Φ| > 1),
     within rounding. ``dyn`` :class:`Dynamics` (Φ), ``meas`` :class:`Measurement` (H),

@@ -1,11 +1,12 @@
-"""Model files (CONTRACT §1): parameterized linear state-space models.
+"""Model files (docs/model-files.md): parameterized linear state-space models.
 
-A :class:`Model` maps the parameter vector θ to the discrete matrices of MATH §1,
+A :class:`Model` maps the parameter vector θ to the discrete matrices of docs/methods.md §1,
 
     x_{k+1} = Φ x_k + Γu u_k + Γw w_k,   z_k = H x_k + D u_k + v_k,
 
 exactly, with their derivatives. Continuous-time models are discretized by the zero-order
-hold of MATH §1, ``expm([[A, B, B_w], [0, 0, 0], [0, 0, 0]]·dt)``; gradients are pulled back
+hold of docs/methods.md §1, ``expm([[A, B, B_w], [0, 0, 0], [0, 0, 0]]·dt)``; gradients are
+pulled back
 through it with the Fréchet adjoint (one ``expm_frechet`` call for all parameters).
 """
 from __future__ import annotations
@@ -53,7 +54,7 @@ class Parameter:
 
 @dataclass(frozen=True)
 class System:
-    """Discrete system matrices at one θ (names as MATH §1)."""
+    """Discrete system matrices at one θ (names as docs/methods.md §1)."""
     Phi: np.ndarray
     Gamma_u: np.ndarray
     Gamma_w: np.ndarray
@@ -282,7 +283,7 @@ class Model:
         """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE and
         Q, R (zero unless they hold noise parameters), dense (p, rows, cols).
 
-        Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (MATH §1); ∂/∂θ_i through
+        Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (docs/methods.md §1); ∂/∂θ_i through
         ``expm_frechet(Mc, ∂Mc/∂θ_i)`` (p calls; only the ML and augmented methods need them).
         """
         ev = self.evaluate(theta)
@@ -571,7 +572,7 @@ def _with_offsets(src, matrices, offsets, outputs, time, declared):
 
 
 def model_from_dict(doc, source="<model>"):
-    """Validate a parsed model document (CONTRACT §1) and build the :class:`Model`."""
+    """Validate a parsed model document (docs/model-files.md) and build the :class:`Model`."""
     src = source
     unknown = set(doc) - TOP_KEYS
     if unknown:

@@ -1,5 +1,5 @@
 """Quasi-Newton machinery: rank-two inverse update (paper App. B, eq. B4), Wolfe line search,
-the paper's stopping rule, and the Gauss–Newton step with step halving (MATH §3)."""
+the paper's stopping rule, and the Gauss–Newton step with step halving (docs/methods.md §3)."""
 from __future__ import annotations
 
 import math

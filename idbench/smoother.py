@@ -1,4 +1,5 @@
-"""The smoothing engine in Python: patterns, steady state, gradient matrices (MATH §2)."""
+"""The smoothing engine in Python: patterns, steady state, gradient matrices
+(docs/methods.md §2)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ from .data import measurement_patterns as patterns  # noqa: F401  (re-exported)
 
 @dataclass(frozen=True)
 class Smoothed:
-    """Smoothed solution of one maneuver at fixed θ (MATH §2).
+    """Smoothed solution of one maneuver at fixed θ (docs/methods.md §2).
 
     x (N, n) smoothed states; w (N-1, q) smoothed process noise; lam (N, n) multipliers
     λ_k = ∇V_k(x̂_k); r (N, m) weighted residuals R⁻¹ν̂_k (0 where missing); cost J*.
@@ -68,7 +69,7 @@ def _spd_inverse_cached(raw, n):
 
 
 def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspace=None):
-    """Backward information filter + forward smoother of MATH §2 on one maneuver.
+    """Backward information filter + forward smoother of docs/methods.md §2 on one maneuver.
 
     ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
     freezes the gains where the backward Riccati recursion has converged (see
@@ -86,7 +87,7 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspa
 
 @dataclass(frozen=True)
 class BackwardPass:
-    """What the backward information filter leaves for the forward pass (MATH §2):
+    """What the backward information filter leaves for the forward pass (docs/methods.md §2):
     S_{0|0}, y_{0|0}, the gains K_B(k) = KB[slot[k]] (KBc where slot[k] = −1), w_B(k).
 
     Time-varying Φ(k) (the augmented smoother): ``wB`` (N−1, q) holds w_B(k) of every step.
@@ -221,7 +222,7 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
     y_{k|k} (:func:`kernels.forward_states`); then λ on the exact rows, ŵ_k = −QΓwᵀλ_{k+1}
     and all gradient matrices G (:func:`kernels.multipliers_gradient`), so that
 
-        J* = ½Σ ν_kᵀr_k + ½Σ ŵ_kᵀQ⁻¹ŵ_k,   ½Σ ŵ_kᵀQ⁻¹ŵ_k = −½⟨Γw, G_Γw⟩_F   (MATH §2).
+        J* = ½Σ ν_kᵀr_k + ½Σ ŵ_kᵀQ⁻¹ŵ_k,   ½Σ ŵ_kᵀQ⁻¹ŵ_k = −½⟨Γw, G_Γw⟩_F   (docs/methods.md §2).
     """
     if bp.Y is None:
         return _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar, P0inv)
@@ -299,7 +300,7 @@ def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, ste
 
 def gradient_matrices(sm, u):
     """G_Φ = Σλ_{k+1}x̂_kᵀ, G_Γu = Σλ_{k+1}u_kᵀ, G_Γw = Σλ_{k+1}ŵ_kᵀ, G_H = −Σ r_k x̂_kᵀ,
-    G_D = −Σ r_k u_kᵀ (MATH §2, paper eq. 7). The time-invariant engine has them already
+    G_D = −Σ r_k u_kᵀ (docs/methods.md §2, paper eq. 7). The time-invariant engine has them already
     (blocks of ``sm.G``, one product over the record, 2(n+m)(n+nu+q) flops per sample);
     otherwise one matrix product each."""
     if sm.G is not None and sm.u is u:

@@ -1,4 +1,5 @@
-"""Exact Fisher information of the paper's scalar design (MATH §5), written independently:
+"""Exact Fisher information of the paper's scalar design (docs/methods.md §5), written
+independently:
 z_k = h x_k + v_k, k = 1..30 (z_0 missing), x_{k+1} = a x_k + u_k + w_k, x_0 = 0 known,
 so z ~ N(μ(θ), Σ(θ)) jointly and F_ij = μ_iᵀΣ⁻¹μ_j + ½tr(Σ⁻¹Σ_iΣ⁻¹Σ_j)."""
 import numpy as np

@@ -1,6 +1,7 @@
 """Brute-force references written independently of the code under test.
 
-dense_map: the whole MAP problem of MATH §2 (over x_0 and w_0..w_{N-2}) as one least-squares
+dense_map: the whole MAP problem of docs/methods.md §2 (over x_0 and w_0..w_{N-2}) as one
+least-squares
 problem; dense_loglik: the joint Gaussian of all present measurements (Cholesky).
 """
 import numpy as np
@@ -26,7 +27,8 @@ def _whiten(M):
 
 
 def dense_map(system, u, z, x0bar, P0=None, x0_known=False):
-    """Minimize J of MATH §2 by one lstsq. z may hold NaN (missing). Returns (x, w, J)."""
+    """Minimize J of docs/methods.md §2 by one lstsq. z may hold NaN (missing).
+    Returns (x, w, J)."""
     N = z.shape[0]
     n, q = system.Phi.shape[0], system.Gamma_w.shape[1]
     T, c = propagation(system, u, N)

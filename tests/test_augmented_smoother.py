@@ -1,6 +1,7 @@
-"""Augmented-state nonlinear smoother (methods/augmented_smoother.py; MATH §4, paper §III).
+"""Augmented-state nonlinear smoother (idbench/methods/augmented_smoother.py; docs/methods.md
+§4, paper §III).
 
-References come from independent computations: smoothing identification (MATH §2, its own
+References come from independent computations: smoothing identification (docs/methods.md §2, its own
 BFGS fit and Hessian-by-differences CRB), finite differences of the augmented model, the
 paper's eq. 35 written out by hand.
 """
@@ -43,7 +44,7 @@ def scalar(variant="correct-q", prior=False):
 
 
 def ct_doc(covariance="diffuse", prior=False):
-    """2-state continuous-time model, ZOH with dt = 0.1 (MATH §1); 5 parameters."""
+    """2-state continuous-time model, ZOH with dt = 0.1 (docs/methods.md §1); 5 parameters."""
     doc = {
         "name": "ct2", "time": "continuous", "dt": 0.1, "states": ["x1", "x2"],
         "inputs": ["u"], "outputs": ["y1", "y2"], "noises": ["w"],
@@ -152,7 +153,7 @@ def test_jacobians_match_finite_differences(which):
 
 
 def test_scalar_jacobians_are_eq35_corrected():
-    """Eq. 35 with the third row of Φ read [0 0 1] (MATH §6)."""
+    """Eq. 35 with the third row of Φ read [0 0 1] (docs/methods.md §6)."""
     model = scalar()[0]
     x, a, h = 0.7, 0.85, 0.45
     F, G, Hy = augmented_jacobians(model, np.array([x, a, h]), np.array([1.0]),
@@ -323,7 +324,7 @@ def test_cli_identify_end_to_end(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["method"] == "augmented-smoother" and doc["converged"] is True
     assert doc["passes"]["augmented_smoother"] == doc["iterations"] + 1
-    # the same J* as smoothing-id (MATH §4): both must land on the same θ within a small
+    # the same J* as smoothing-id (docs/methods.md §4): both must land on the same θ within a small
     # fraction of the CRB (the paper's four-digit rule stops both a little early)
     si_out = tmp_path / "si.json"
     assert cli.main(["identify", str(tmp_path / "model.toml"), str(tmp_path / "doublet.csv"),
@@ -335,7 +336,7 @@ def test_cli_identify_end_to_end(tmp_path, capsys):
 
 def test_active_bound_gives_the_constrained_minimum():
     """With a ≤ 0.88 (below the free optimum) θ̂ is (0.88, argmin_h J*(0.88, h)); the 1-D
-    reference minimizes smoothing-id's J* (MATH §2) by Brent's method."""
+    reference minimizes smoothing-id's J* (docs/methods.md §2) by Brent's method."""
     from scipy.optimize import minimize_scalar
     model, ds = scalar()
     model = replace(model, parameters=(replace(model.parameters[0], upper=0.88),

@@ -1,4 +1,4 @@
-"""Command line (CONTRACT §3): the JSON of identify, list, simulate, and bad input:
+"""Command line (docs/cli.md): the JSON of identify, list, simulate, and bad input:
 exit 2, one line on stderr naming the file and the field, no traceback, nothing written."""
 import json
 import shutil

@@ -1,4 +1,5 @@
-"""The safe expression parser (CONTRACT §1): values, exact derivatives, refusals, fuzzing."""
+"""The safe expression parser (docs/model-files.md): values, exact derivatives, refusals,
+fuzzing."""
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st

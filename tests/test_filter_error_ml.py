@@ -1,9 +1,9 @@
-"""Filter-error maximum likelihood (issue 3; MATH §3, paper §III eqs. 11–25).
+"""Filter-error maximum likelihood (issue 3; docs/methods.md §3, paper §III eqs. 11–25).
 
 Every reference is computed here, independently of idbench.filtering: the scalar closed
 forms of eqs. 18–23, central differences of J_ml, a dense joint-Gaussian likelihood
 (Cholesky of the covariance of all present measurements), its argmin by scipy, and the
-exact Fisher information of the paper's scalar design (MATH §5).
+exact Fisher information of the paper's scalar design (docs/methods.md §5).
 """
 import json
 import math
@@ -111,7 +111,7 @@ def test_steady_state_reproduces_scalar_closed_forms():
 
 
 def test_sensitivity_filters_reproduce_scalar_recursions_22_23():
-    """Eqs. 21–23 with the indexing derived from MATH §3 (ν(i) = z(i) − h x̄(i)):
+    """Eqs. 21–23 with the indexing derived from docs/methods.md §3 (ν(i) = z(i) − h x̄(i)):
 
         x̄(i+1)  = a_f x̄(i) + u(i) + aK z(i),                 a_f = a(1 − hK)
         x̄_a(i+1) = a_f x̄_a(i) + ∂a_f/∂a x̄(i) + (K + a∂K/∂a) z(i),   ∇_aν = −h x̄_a
@@ -153,7 +153,7 @@ def test_sensitivity_filters_reproduce_scalar_recursions_22_23():
     rbar = R_ + H_ ** 2 * (A * A * P + Q_)
     drbar = [H_ ** 2 * (2 * A * P + A * A * Pa), 2 * H_ * (A * A * P + Q_) + H_ ** 2 * A * A * Ph]
     np.testing.assert_allclose(dRbar[:, 0, 0], drbar, rtol=1e-10)
-    # gradient: eqs. 24–25 with 1/r̄ (errata) plus the ∂r̄ terms of known noise (MATH §3)
+    # gradient: eqs. 24–25 with 1/r̄ (errata) plus the ∂r̄ terms of known noise (docs/methods.md §3)
     grad = [np.sum(nu * d) / rbar - 0.5 * np.sum(nu ** 2) * dr / rbar ** 2 + 0.5 * N * dr / rbar
             for d, dr in zip((nua, nuh), drbar)]
     problem = Problem(model, Dataset.of([make_maneuver(u, z)]))
@@ -333,7 +333,7 @@ def test_bounded_estimate_is_the_bounded_oracle_argmin():
     assert np.all(np.abs(res.estimates - ref.x) < 0.05 * res.crb), (res.estimates, ref.x)
 
 
-# -- the paper's scalar scenario: CRB vs exact Fisher information (MATH §5) -------------------
+# -- the paper's scalar scenario: CRB vs exact Fisher information (docs/methods.md §5) -------------
 
 def exact_fisher_crb(a, h, q, r=0.1, N=31):
     """z_k = h x_k + v_k, k = 1..N-1 (z_0 missing), x_{k+1} = a x_k + u_k + w_k, x_0 = 0:
@@ -356,7 +356,7 @@ def exact_fisher_crb(a, h, q, r=0.1, N=31):
 
 
 def test_exact_fisher_reference_reproduces_math_section_5():
-    # MATH §5: ≈ (0.0099, 0.024) with q = 0.01, ≈ (0.020, 0.044) assuming q = 0.1
+    # docs/methods.md §5: ≈ (0.0099, 0.024) with q = 0.01, ≈ (0.020, 0.044) assuming q = 0.1
     np.testing.assert_allclose(exact_fisher_crb(0.9, 0.5, 0.01), [0.0099, 0.024], rtol=0.02)
     np.testing.assert_allclose(exact_fisher_crb(0.9, 0.5, 0.1), [0.020, 0.044], rtol=0.02)
 

@@ -33,6 +33,6 @@ def test_kalman_filter_matches_filterpy():
     np.testing.assert_allclose(xfilt, np.array(ref_filt), rtol=1e-9, atol=1e-10)
     assert quad == pytest.approx(ref_quad, rel=1e-9)
     assert count == N * 3
-    # the smoother's J* equals the filter's innovation form (MATH §2)
+    # the smoother's J* equals the filter's innovation form (docs/methods.md §2)
     assert smooth(s, make_maneuver(u, z), x0, np.linalg.inv(P0)).cost == pytest.approx(
         quad, rel=1e-9)

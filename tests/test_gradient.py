@@ -1,4 +1,4 @@
-"""Smoothing-id gradient (paper eq. 7, MATH §2) vs central differences of the dense J*.
+"""Smoothing-id gradient (paper eq. 7, docs/methods.md §2) vs central differences of the dense J*.
 
 The test writes the matrices as plain Python functions of θ (and, in continuous time, the
 zero-order hold with scipy's expm) so that the reference shares no code with idbench.

@@ -50,7 +50,7 @@ def evaluate(name, model, dataset, theta, **opts):
 # -- independent references ------------------------------------------------------------------
 
 def propagation(Phi, Gu, Gw, u):
-    """x_k = T_k v + c_k, v = [x_0; w_0; ...; w_{N-2}] (MATH §1 unrolled)."""
+    """x_k = T_k v + c_k, v = [x_0; w_0; ...; w_{N-2}] (docs/methods.md §1 unrolled)."""
     N, n, q = u.shape[0], Phi.shape[0], Gw.shape[1]
     T = np.zeros((N, n, n + q * (N - 1)))
     c = np.zeros((N, n))

@@ -1,4 +1,4 @@
-"""Smoothing identification on the paper's scalar scenario (§III, MATH §5)."""
+"""Smoothing identification on the paper's scalar scenario (§III, docs/methods.md §5)."""
 import numpy as np
 import pytest
 
@@ -9,7 +9,8 @@ from idbench.simulate import find_scenario
 
 
 def test_exact_fisher_matches_the_values_quoted_from_the_paper_design():
-    # MATH §5: ≈ (0.0099, 0.024) at the truth with q = 0.01, ≈ (0.020, 0.044) with q = 0.1
+    # docs/methods.md §5: ≈ (0.0099, 0.024) at the truth with q = 0.01,
+    # ≈ (0.020, 0.044) with q = 0.1
     np.testing.assert_allclose(scalar_crb(0.9, 0.5, 0.01), [0.0099, 0.024], rtol=0.02)
     np.testing.assert_allclose(scalar_crb(0.9, 0.5, 0.1), [0.020, 0.044], rtol=0.02)
 

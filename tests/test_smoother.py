@@ -1,4 +1,4 @@
-"""The information smoother of MATH §2 against the dense least-squares oracle."""
+"""The information smoother of docs/methods.md §2 against the dense least-squares oracle."""
 import numpy as np
 import pytest
 
@@ -37,7 +37,7 @@ def test_smoother_matches_dense_oracle(seed, prior):
 
 
 def test_multiplier_identities():
-    """ŵ_k = −QΓwᵀλ_{k+1}; λ_k = Φᵀλ_{k+1} − HᵀR⁻¹ν̂_k; x̂_0 = x̄_0 − P_0λ_0 (MATH §2)."""
+    """ŵ_k = −QΓwᵀλ_{k+1}; λ_k = Φᵀλ_{k+1} − HᵀR⁻¹ν̂_k; x̂_0 = x̄_0 − P_0λ_0 (docs/methods.md §2)."""
     rng, s, u, z = case(7, missing=False)
     x0bar = rng.normal(size=3)
     P0 = np.diag([0.7, 1.3, 2.0])
@@ -50,7 +50,7 @@ def test_multiplier_identities():
 
 
 def test_cost_equals_kalman_innovation_form():
-    """J* = ½Σ eᵀΣ⁻¹e over the forward filter's innovations (MATH §2), written here."""
+    """J* = ½Σ eᵀΣ⁻¹e over the forward filter's innovations (docs/methods.md §2), written here."""
     rng, s, u, z = case(3, missing=False)
     x0bar, P0 = rng.normal(size=3), np.eye(3) * 0.8
     sm = smooth(s, make_maneuver(u, z), x0bar, np.linalg.inv(P0))
