@@ -18,10 +18,13 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 BENCH ?= scalar-doublet scalar-multi bo105-3211 consistency scaling perf
+NOISE_BENCH ?= scalar-noise   # q and r unknown: results/noise/ (its own report)
 
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
 	  $(BIN)/idbench bench $(BENCH) --jobs 2 --output results
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	  $(BIN)/idbench bench $(NOISE_BENCH) --jobs 2 --output results/noise
 
 report: $(STAMP)
 	$(BIN)/idbench report results

@@ -448,10 +448,10 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
         return pt.gradient if pt is not None else np.full(objective.size, np.nan)
 
     def exact_hessian(x):   # the objective's own Hessian, else central differences
+        if not objective.has_hessian:
+            return hessian_by_differences(gradient_or_nan, x)
         with hessian_passes(problem):
             hess = safely(objective.hessian, x)
-        if hess is None and not objective.has_hessian:
-            return hessian_by_differences(gradient_or_nan, x)
         return hess if hess is not None else np.full((objective.size,) * 2, np.nan)
 
     H0 = None

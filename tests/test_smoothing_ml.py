@@ -161,3 +161,13 @@ def test_filter_error_ml_adjoint_estimates_noise_parameters():
     adj = fit("filter-error-ml", model, data, gradient="adjoint")
     assert adj.converged, adj.message
     assert np.all(np.abs(ml.estimates - adj.estimates) / ml.crb < 0.01)
+
+
+def test_filter_error_ml_adjoint_with_noise_parameters_and_the_steady_filter():
+    """The steady filter's default analytic sensitivities hold Q and R fixed: with noise
+    parameters the adjoint's H_0 and CRB must not come from them (they once did: q ran off)."""
+    model = model_from_dict(scalar_noise_doc(1000))
+    data = noise_data(model, 1000, 5)
+    res = fit("filter-error-ml", model, data, gradient="adjoint", steady_state="true")
+    assert res.converged, res.message
+    assert np.all(np.abs(res.estimates - model.theta_true) < 4 * res.crb), res.estimates
