@@ -210,6 +210,27 @@ def covariance_predict(Phi, P, GQG, T, out):
             out[j, i] = s
 
 
+@njit(cache=True)
+def riccati_converged(S, Sprev, tol, check, have_prev):
+    """The freezing test of every backward Riccati recursion (the smoother's, the
+    log-determinant's, the tangent pass's): on a sample where it may freeze (``check``: all
+    outputs measured, freezing allowed), has S_{k|k} changed by at most tol·max|S| since the
+    previous such sample? Sprev takes S. Returns (converged, have_prev)."""
+    if not check:
+        return False, False
+    converged = False
+    if have_prev:
+        diff = 0.0
+        big = 0.0
+        for i in range(S.shape[0]):
+            for j in range(S.shape[1]):
+                diff = max(diff, abs(S[i, j] - Sprev[i, j]))
+                big = max(big, abs(S[i, j]))
+        converged = diff <= tol * big
+    Sprev[:, :] = S
+    return converged, True
+
+
 # -- backward information filter (docs/methods.md §2) ----------------------------------------------
 
 
@@ -394,20 +415,8 @@ def backward_information(dyn, info, rec, gains, freeze_tol):
                 wB[k - 1, a] = gy[a]
             cholesky_solve_inplace(C, q, KB[sl])
             cholesky_solve_inplace(C, q, wB[k - 1])
-        converged = False
-        if can_freeze and p == full:
-            if have_prev:
-                diff = 0.0
-                big = 0.0
-                for i in range(n):
-                    for j in range(n):
-                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
-                        big = max(big, abs(S[i, j]))
-                converged = diff <= freeze_tol * big
-            Sprev[:, :] = S
-            have_prev = True
-        else:
-            have_prev = False
+        converged, have_prev = riccati_converged(S, Sprev, freeze_tol,
+                                                 can_freeze and p == full, have_prev)
         if converged:
             Sfrz[:, :] = S
             KBc[:, :] = KB[sl]
@@ -924,20 +933,8 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk)
         if k == 0:
             S0[:, :] = S
             break
-        converged = False
-        if can_freeze and p == full:
-            if have_prev:
-                diff = 0.0
-                big = 0.0
-                for i in range(n):
-                    for j in range(n):
-                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
-                        big = max(big, abs(S[i, j]))
-                converged = diff <= freeze_tol * big
-            Sprev[:, :] = S
-            have_prev = True
-        else:
-            have_prev = False
+        converged, have_prev = riccati_converged(S, Sprev, freeze_tol,
+                                                 can_freeze and p == full, have_prev)
         if used >= KB.shape[0]:
             return -1, nck, any_frozen
         sl = used

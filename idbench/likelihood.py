@@ -64,7 +64,7 @@ import numpy as np
 from numba import njit
 from scipy.linalg import cho_factor, cho_solve, solve_discrete_lyapunov
 
-from .kernels import _chol_solve_rows, cholesky_inplace
+from .kernels import _chol_solve_rows, cholesky_inplace, riccati_converged
 from .smoother import FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices, smooth
 
 LN2PI = float(np.log(2.0 * np.pi))
@@ -141,20 +141,8 @@ def _backward_logdet(Phi, Gw, Qinv, W, pat, full, freeze_tol, Mst, Kst, Cst, slo
         if k == 0:
             S00[:, :] = S
             break
-        converged = False
-        if can_freeze and p == full:
-            if have_prev:
-                diff = 0.0
-                big = 0.0
-                for i in range(n):
-                    for j in range(n):
-                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
-                        big = max(big, abs(S[i, j]))
-                converged = diff <= freeze_tol * big
-            Sprev[:, :] = S
-            have_prev = True
-        else:
-            have_prev = False
+        converged, have_prev = riccati_converged(S, Sprev, freeze_tol,
+                                                 can_freeze and p == full, have_prev)
         if used >= Mst.shape[0]:
             return -1, used, nfrozen, ldsum, ldinf
         sl = used

@@ -49,7 +49,7 @@ from numba import njit
 from scipy.linalg import cho_factor, cho_solve, expm_frechet
 
 from .expr import affine_form
-from .kernels import cholesky_inplace, cholesky_solve_inplace
+from .kernels import cholesky_inplace, cholesky_solve_inplace, riccati_converged
 from .smoother import (FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices,
                        smooth)
 
@@ -151,20 +151,8 @@ def _gains(Phi, Gw, Qinv, W, pat, full, tol, S_st, Ci_st, KBPhi_st, TG_st, sslot
                 for a in range(q):
                     s -= KBPhi_st[sl, a, i] * Gw[j, a]
                 TG_st[sl, j, i] = s
-        converged = False
-        if tol > 0.0 and p == full:
-            if have_prev:
-                diff = 0.0
-                big = 0.0
-                for i in range(n):
-                    for j in range(n):
-                        diff = max(diff, abs(S[i, j] - Sprev[i, j]))
-                        big = max(big, abs(S[i, j]))
-                converged = diff <= tol * big
-            Sprev[:, :] = S
-            have_prev = True
-        else:
-            have_prev = False
+        converged, have_prev = riccati_converged(S, Sprev, tol, tol > 0.0 and p == full,
+                                                 have_prev)
         if converged:
             S_st[0] = S_st[sl]
             Ci_st[0] = Ci_st[sl]

@@ -90,15 +90,21 @@ def test_converged_means_a_minimum(tmp_path, capsys):
     the exact Hessian is positive definite, or says it did not: never 'converged' where
     the Hessian is not positive definite."""
     model, data = scalar_files(tmp_path, a0=10.0)
+    ran = 0
     for method in ("smoothing-id", "smoothing-ml", "filter-error-ml"):
         code, out, err = identify(capsys, model, data, "--method", method)
         if code == 2:                      # an input error (e.g. no steady filter) is fine
+            assert len(err.strip().splitlines()) == 1, err
             continue
+        assert code == 0, err
+        ran += 1
         doc = json.loads(out)
         if doc["converged"]:
             assert doc["optimality"] <= 1e-3 and abs(doc["parameters"]["a"]["estimate"]) < 1.2
         else:
-            assert doc["message"], doc
+            assert doc["message"].startswith(("not optimal", "reached max_iter", "step halving",
+                                              "line search", "no ")), doc["message"]
+    assert ran >= 1                        # the test must see at least one answer
 
 
 def test_a_steady_state_filter_needs_one_at_the_start(tmp_path, capsys):
