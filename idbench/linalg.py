@@ -24,3 +24,14 @@ def spd_inverse(M):
     """M⁻¹ of a symmetric positive definite M by Cholesky, symmetrized (LinAlgError if M is
     not positive definite)."""
     return sym(spd_solve(M, np.eye(M.shape[0])))
+
+
+def positive_definite(M):
+    """Whether the Cholesky factorization of M succeeds (a finite, positive definite M)."""
+    if not np.all(np.isfinite(M)):
+        return False
+    try:
+        np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return False
+    return True

@@ -22,6 +22,7 @@ from scipy.linalg import expm, expm_frechet
 
 from .errors import EvaluationError, InputError, quote
 from .expr import NOT_NUMBERS, Expr, ExprError
+from .linalg import positive_definite
 
 DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 CONTINUOUS = ("A", "B", "B_w", "H", "D")
@@ -340,13 +341,9 @@ def _short(values, limit=80):
 def _positive_definite(M):
     if not M.size:
         return True
-    if not np.allclose(M, M.T, rtol=1e-12, atol=1e-14) or not np.all(np.isfinite(M)):
+    if not np.all(np.isfinite(M)) or not np.allclose(M, M.T, rtol=1e-12, atol=1e-14):
         return False
-    try:
-        np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        return False
-    return True
+    return positive_definite(M)
 
 
 # -- loading ---------------------------------------------------------------------------

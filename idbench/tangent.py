@@ -49,6 +49,7 @@ from numba import njit
 from scipy.linalg import cho_factor, cho_solve, expm_frechet
 
 from .expr import affine_form
+from .linalg import positive_definite
 from .kernels import cholesky_inplace, cholesky_solve_inplace, riccati_converged
 from .smoother import (FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices,
                        smooth)
@@ -247,13 +248,11 @@ class Curvature:
     def newton(self):
         """(matrix, name) for a Newton step: the exact Hessian where it is positive
         definite (Cholesky succeeds), otherwise the Gauss–Newton matrix."""
-        try:
-            np.linalg.cholesky(self.hessian)
+        if positive_definite(self.hessian):
             return self.hessian, "hessian"
-        except np.linalg.LinAlgError:
-            if self.gauss_newton is None:
-                raise
-            return self.gauss_newton, "gauss-newton"
+        if self.gauss_newton is None:
+            raise np.linalg.LinAlgError("Hessian not positive definite, no Gauss–Newton matrix")
+        return self.gauss_newton, "gauss-newton"
 
 
 def _pull(jac, G):
@@ -645,7 +644,7 @@ def second_term(model, theta):
 # -- several maneuvers ------------------------------------------------------------------
 
 def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=False,
-                    prior=None, gauss_newton=True):
+                    prior=None, gauss_newton=True, second=True):
     """J_T = prior + Σ_j α_j J*_j with its gradient, exact Hessian and Gauss–Newton matrix.
 
     As :func:`idbench.methods.smoothing_id.cost_and_gradient`: ``prior`` None takes the
@@ -653,7 +652,9 @@ def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=
     ``Problem.prior_term`` adds), False leaves it out, a pair (mean, weight) gives it. The
     α-weighted gradient matrices are summed first, so the second-derivative term of the
     model matrices is evaluated once for all maneuvers. ``gauss_newton`` as
-    :func:`hessian`. Returns a :class:`Curvature`.
+    :func:`hessian`. ``second`` False leaves that term out (the Hessian of the tangent
+    problems alone; :func:`add_second_term` completes it later from the result's G).
+    Returns a :class:`Curvature`.
     """
     theta = np.asarray(theta, dtype=float)
     system, jac = model.system(theta, jacobians=True)
@@ -673,8 +674,8 @@ def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=
             GN = GN + alpha * cv.gauss_newton
         Gtot = ({k: alpha * v for k, v in cv.G.items()} if Gtot is None else
                 {k: Gtot[k] + alpha * v for k, v in cv.G.items()})
-    S2 = second_term(model, theta)(Gtot)
-    Hs = Hs + 0.5 * (S2 + S2.T)
+    if second:
+        Hs = Hs + _symmetric_second(model, theta, Gtot)
     if prior is None:
         prior = model.prior()
     if prior is not False:
@@ -688,14 +689,26 @@ def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=
     return Curvature(float(J), grad, Hs, GN, Gtot, initial_states=tuple(x0s))
 
 
-def problem_hessian(problem, theta, steady=False, gauss_newton=True):
+def _symmetric_second(model, theta, G):
+    S2 = second_term(model, theta)(G)
+    return 0.5 * (S2 + S2.T)
+
+
+def add_second_term(model, theta, hessian, G):
+    """``hessian`` + Σ_X ⟨G_X, ∂²X/∂θ_i∂θ_j⟩ (symmetrized): the exact Hessian from one
+    computed with ``second=False`` and its gradient matrices G, at the same θ."""
+    return hessian + _symmetric_second(model, np.asarray(theta, dtype=float), G)
+
+
+def problem_hessian(problem, theta, steady=False, gauss_newton=True, second=True):
     """:func:`dataset_hessian` on an :class:`idbench.problem.Problem` (its x̄_0, P_0⁻¹,
-    known x_0 and prior): the curvature of the cost of smoothing identification. Counts
+    known x_0 and prior): the curvature of the cost of smoothing identification (``second``
+    as :func:`dataset_hessian`). Counts
     one ``smoother`` and one ``tangent`` pass per maneuver in ``problem.passes``."""
     cv = dataset_hessian(problem.model, theta, problem.dataset, problem.x0bar,
                          problem.P0inv, problem.x0_known, steady,
                          prior=(problem.prior_mean, problem.prior_weight),
-                         gauss_newton=gauss_newton)
+                         gauss_newton=gauss_newton, second=second)
     problem.passes["smoother"] += len(problem.dataset.maneuvers)
     problem.passes["tangent"] += len(problem.dataset.maneuvers)
     return cv

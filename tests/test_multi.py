@@ -2,6 +2,7 @@
 no extra parameters, and a reduced BO-105 identification that converges in CI time."""
 import numpy as np
 
+from idbench import tangent
 from idbench.method import get_method
 from idbench.model import model_from_dict
 from idbench.problem import Problem
@@ -18,8 +19,11 @@ def test_smoother_recovers_each_maneuvers_initial_state_without_parameters():
         {"estimate_initial_state": "true", "steady_state": "true", "gradient": "sensitivity"}))
     assert r_si.converged and r_ml.converged
     assert r_si.estimates.size == 2  # θ only: the x0 come with the smoothing pass
-    # Newton (the default): per maneuver one smoothing pass and one tangent pass
-    assert r_si.gradient_passes == 3 * 2 and r_ml.gradient_passes == 3 * (2 + 1 + 1)
+    # Newton (the default): per maneuver one smoothing pass and one tangent pass, and a
+    # second pair for the Gauss–Newton matrix where the start's Hessian is indefinite
+    start = tangent.problem_hessian(Problem(model, data), model.theta0)
+    pairs = 1 if np.linalg.eigvalsh(start.hessian).min() > 0 else 2
+    assert r_si.gradient_passes == 3 * 2 * pairs and r_ml.gradient_passes == 3 * (2 + 1 + 1)
     truth = [3.0, -2.0, 1.0]
     x0_si = np.array(r_si.initial_states).ravel()
     x0_ml = np.array(r_ml.initial_states).ravel()

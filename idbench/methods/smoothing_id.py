@@ -3,11 +3,12 @@
 One backward-information-filter / forward-smoother pass per maneuver gives J* and, through
 the envelope theorem (paper eq. 7), the gradient for every parameter at once.
 
-* ``optimizer=newton`` (default): Newton steps with the exact Hessian of J* from the
-  tangent pass (docs/methods.md §9: the derivatives of the smoothed states for all p
-  parameters through the same gains, one backward sweep with p right-hand sides; the
-  Gauss–Newton / variable-projection matrix where the Hessian is indefinite), on the shared
-  Gauss–Newton driver with step halving; CRB = sqrt(diag(∇²J*⁻¹)) at the answer.
+* ``optimizer=newton`` (default): Newton steps with the Hessian of J* from the tangent
+  pass (docs/methods.md §2, §9: the derivatives of the smoothed states for all p parameters
+  through the same gains, one backward sweep with p right-hand sides; the model matrices'
+  second derivatives added only at the answer; the Gauss–Newton / variable-projection
+  matrix where the Hessian is indefinite), on the shared Gauss–Newton driver with step
+  halving; the exact Hessian judges the answer; CRB = sqrt(diag(∇²J*⁻¹)) there.
 * ``optimizer=bfgs``: the paper's rank-two (BFGS) quasi-Newton update from H_0 = I (eq. 10,
   App. B) on the shared quasi-Newton driver; CRB from the final BFGS matrix (eq. 36,
   ``crb=bfgs``: approximate) or from the exact Hessian (``crb=hessian``).
@@ -19,9 +20,10 @@ import numpy as np
 
 from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
                             refuse_noise_parameters)
+from idbench.linalg import positive_definite
 from idbench.method import Method, Option
 from idbench.smoother import gradient_matrices, smooth
-from idbench.tangent import problem_hessian
+from idbench.tangent import add_second_term, problem_hessian
 
 
 def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
@@ -76,19 +78,29 @@ class SmoothingObjective(Objective):
         return Point(x, J, g, data=tuple(x0s))
 
     def evaluate(self, x, curvature=True):
+        """Newton's curvature: the tangent problems' Hessian — without the model matrices'
+        second derivatives (in continuous time the ZOH's, a block Fréchet derivative per
+        parameter: a third of a Hessian's cost on BO-105 and 0.15 % of its norm), which
+        :meth:`final_curvature` adds once at the answer — or, where that is not positive
+        definite, the Gauss–Newton matrix (a second sweep)."""
         if self.curvature == "none" or not curvature:
             return self.trial(x)
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
-        cv = problem_hessian(self.problem, x, self.steady)
-        matrix, _ = cv.newton()      # the Hessian, or Gauss–Newton where it is indefinite
-        return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + (cv.hessian,))
+        cv = problem_hessian(self.problem, x, self.steady, gauss_newton=False, second=False)
+        matrix = cv.hessian
+        if not positive_definite(matrix):
+            matrix = problem_hessian(self.problem, x, self.steady, second=False).gauss_newton
+        return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
 
     def hessian(self, x):
         return problem_hessian(self.problem, np.asarray(x, dtype=float), self.steady,
                                gauss_newton=False).hessian
 
     def final_curvature(self, point):
-        return point.data[-1]        # the exact Hessian judges the answer
+        """The exact Hessian judges the answer: the point's, completed by the second
+        derivatives of the model matrices."""
+        hess, G = point.data[-1]
+        return add_second_term(self.problem.model, point.x[:self.p], hess, G)
 
     def initial_states(self, point):
         return point.data[:len(self.problem.dataset.maneuvers)]
