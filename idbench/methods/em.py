@@ -1,15 +1,18 @@
-"""Expectation–maximization (Shumway & Stoffer 1982) with Q and R fixed: docs/methods.md §12.
+"""Expectation–maximization (Shumway & Stoffer 1982) for θ of Φ, Γu, H, D and of the noise
+covariances Q, R: docs/methods.md §12.
 
-Discrete time, [Φ Γu](θ) = F_0 + Σθ_iF_i, [H D](θ) = G_0 + Σθ_iG_i, ξ_k = [x_k; u_k]. The cost
-(:class:`EMObjective`, so ``evaluate`` is the generic one) is the exact NLL of the shared
-Kalman filter (idbench.smoother.kalman), up to ½M ln 2π; its gradient comes from the E-step
-by Fisher's identity (Louis 1982), ∇J(θ') = Mθ' − b, with (M, b) the quadratic form of the
-expected complete-data NLL (:meth:`EMObjective.e_step`: smoothed means from
+Discrete time, [Φ Γu](θ) = F_0 + Σθ_iF_i, [H D](θ) = G_0 + Σθ_iG_i, ξ_k = [x_k; u_k]; Q and R
+split into blocks with a closed-form M-step (idbench.em_noise). The cost (:class:`EMObjective`)
+is the exact NLL of the shared Kalman filter (idbench.smoother.kalman), up to ½M ln 2π; its
+gradient comes from the E-step by Fisher's identity (Louis 1982): Mθ' − b for Φ, Γu, H, D,
+with (M, b) the quadratic form of the expected complete-data NLL, and ⟨∂E/∂Q, ∂Q/∂θ_i⟩ +
+⟨∂E/∂R, ∂R/∂θ_i⟩ for the noise parameters (:meth:`EMObjective.e_step`: smoothed means from
 idbench.smoother.smooth, covariances from the RTS pass idbench.kernels.rts_covariances). EM
-keeps its own loop: M-step θ_new = M⁻¹b (:func:`m_step`), stop by the rule of
-docs/methods.md §2 guarded by :func:`remaining_decrease` (EM converges linearly); CRB from
-the observed information, central differences of that gradient (2p E-steps); the result
-by idbench.driver.build_result.
+keeps its own loop of ECM steps (Meng & Rubin 1993, :meth:`EMObjective.ecm_step`): θ of Φ,
+Γu, H, D by θ_new = M⁻¹b at the old Q, R (:func:`m_step`), then Q, R in closed form given
+θ_new; stop by the rule of docs/methods.md §2 guarded by :func:`remaining_decrease` (EM
+converges linearly); CRB from the observed information, central differences of the exact
+gradient (2p E-steps); the result by idbench.driver.build_result.
 
 Passes (measured): ``filter``, ``smoother``, ``covariance`` += 1 per maneuver per evaluation
 (3 per maneuver per gradient); the CRB's E-steps count as ``smoother_hessian`` and
@@ -22,11 +25,13 @@ import math
 import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
-                            build_result, judge, refuse_noise_parameters, stop_message)
+                            build_result, judge, stop_message)
+from idbench.em_noise import (Moments, block_step, covariance_gradient, noise_model,
+                              process_weight, second_moment)
 from idbench.errors import InputError
 from idbench.expr import affine_form
 from idbench.kernels import rts_covariances
-from idbench.linalg import spd_solve
+from idbench.linalg import spd_solve, sym
 from idbench.method import Method
 from idbench.optimize import converged_by, hessian_by_differences, max_step
 from idbench.result import Iteration
@@ -46,21 +51,17 @@ def smoothed_covariances(system, maneuver, P0):
     return Ps, Plag
 
 
-def _add_block(M, b, a, F, W, X, P, C, F0):
-    """M, b += α × one block of the expected complete-data NLL (:meth:`EMObjective.e_step`):
-    S = XᵀX + blockdiag(ΣP, 0) (rows of X: ξ̂_k), C = Σ E[target_k ξ_kᵀ]."""
-    n = P.shape[1]
-    S = X.T @ X
-    S[:n, :n] += P.sum(axis=0)
-    S = 0.5 * (S + S.T)
-    M += a * np.einsum("iab,jad,db->ij", F, np.einsum("ac,jcd->jad", W, F), S)
-    b += a * np.einsum("iab,ab->i", F, W @ (C - F0 @ S))
+def _add_block(M, b, F, W, S, C, F0):
+    """M, b += one block of the expected complete-data NLL (:meth:`EMObjective.e_step`)."""
+    M += np.einsum("iab,jad,db->ij", F, np.einsum("ac,jcd->jad", W, F), S)
+    b += np.einsum("iab,ab->i", F, W @ (C - F0 @ S))
 
 
 class EMObjective(Objective):
     """J = −ln L (trial: one filter pass per maneuver); evaluate adds the E-step, whose (M, b)
-    give ∇J = Mθ − b and the M-step. The constructor refuses, naming the field, the models
-    docs/methods.md §12 lists (its complete-data likelihood needs them)."""
+    give ∇J = Mθ − b for Φ, Γu, H, D and whose moments give the noise parameters' part and
+    the M-step. The constructor refuses, naming the field, the models docs/methods.md §12
+    lists (its complete-data likelihood needs them)."""
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
@@ -74,12 +75,16 @@ class EMObjective(Objective):
             raise InputError(src, "initial_state.covariance", "EM needs a proper P0 or a known "
                              "initial state (the exact likelihood of the Kalman filter starts "
                              "from it); 'diffuse' is not supported")
-        refuse_noise_parameters(problem, "em", "EM holds Q and R fixed")
+        self.noise = np.isin(model.names, model.noise_parameters)
         for key in ("Phi", "Gamma_u", "Gamma_w", "H", "D"):
             for r, c, ex in model.matrices[key].entries:
                 if key == "Gamma_w" and ex.names:
-                    raise InputError(src, f"parameters.{min(ex.names)}", "enters Gamma_w: EM (Q "
-                                     "and R fixed) updates parameters of Phi, Gamma_u, H, D only")
+                    raise InputError(src, f"parameters.{min(ex.names)}", "enters Gamma_w: EM "
+                                     "updates parameters of Phi, Gamma_u, H, D, Q, R only")
+                if ex.names & set(model.noise_parameters):
+                    shared = min(ex.names & set(model.noise_parameters))
+                    raise InputError(src, f"parameters.{shared}", "enters a noise covariance "
+                                     "and a system matrix: EM's two M-steps need them apart")
                 if affine_form(ex) is None:
                     raise InputError(src, f"matrices.{key}[{r}][{c}]",
                                      f"parameter {min(ex.names)!r} enters non-affinely: EM's "
@@ -90,22 +95,19 @@ class EMObjective(Objective):
         self.G = np.concatenate([jac["H"], jac["D"]], axis=2)              # (p, m, n+nu)
         self.F0 = np.hstack([s.Phi, s.Gamma_u]) - np.tensordot(th0, self.F, 1)
         self.G0 = np.hstack([s.H, s.D]) - np.tensordot(th0, self.G, 1)
-        Sw = s.Gamma_w @ s.Q @ s.Gamma_w.T
-        vals, vecs = np.linalg.eigh(0.5 * (Sw + Sw.T))
-        keep = vals > 1e-12 * max(float(np.max(vals, initial=0.0)), 1e-300)
-        Vk = vecs[:, keep]
-        self.W = (Vk / vals[keep]) @ Vk.T
+        self.dQ, self.dR = jac["Q"], jac["R"]                              # constant: affine
+        W, Vk = process_weight(s.Gamma_w, s.Q)
+        self.W = None if "Q" in model.noise else W                         # Q fixed: once
         outside = np.eye(model.n) - Vk @ Vk.T
-        for Fi, Gi, name in zip(self.F, self.G, model.names):
+        for Fi, Gi, name, noise in zip(self.F, self.G, model.names, self.noise):
             if np.any(Fi) and np.linalg.norm(outside @ Fi) > 1e-10 * np.linalg.norm(Fi):
                 raise InputError(src, f"parameters.{name}", "moves a state equation without "
                                  "process noise (outside the range of Gamma_w Q Gamma_wᵀ): "
                                  "the EM complete-data likelihood is degenerate in it")
-            if not (np.any(Fi) or np.any(Gi)):
+            if not (noise or np.any(Fi) or np.any(Gi)):
                 raise InputError(src, f"parameters.{name}", "enters no matrix EM updates")
+        self.blocks, self.Gw_pinv = noise_model(problem, s.Gamma_w)
         self.P0 = np.zeros((model.n,) * 2) if problem.x0_known else np.array(model.P0, float)
-        self.Rts = [pattern_matrices(np.zeros((man.z.shape[1], model.n)), model.R,
-                                     man.patterns[1])[2] for man in problem.dataset.maneuvers]
 
     def trial(self, x):
         pr, theta = self.problem, np.asarray(x, dtype=float)
@@ -120,24 +122,20 @@ class EMObjective(Objective):
 
     def evaluate(self, x, curvature=True):
         point = x if isinstance(x, Point) else self.trial(x)
-        M, b = self.e_step(point.x)
-        return Point(point.x, point.cost, M @ point.x - b, data={"M": M, "b": b})
+        mom = self.e_step(point.x)
+        M, b = self.quadratic(point.x, mom)
+        gradient = M @ point.x - b + self.noise_gradient(point.x, mom)
+        return Point(point.x, point.cost, gradient, data={"M": M, "b": b, "moments": mom})
 
     def e_step(self, theta, kind=""):
-        """(M, b) of the expected complete-data NLL ½θᵀMθ − bᵀθ at θ' (Shumway & Stoffer,
-        *Time Series Analysis*, 4th ed., §6.3), W = (ΓwQΓwᵀ)⁺, R̃_p = R_s⁻¹ embedded,
-        S_k = E[ξ_kξ_kᵀ] = ξ̂_kξ̂_kᵀ + blockdiag(P_k, 0), C_k = E[x_{k+1}ξ_kᵀ] = x̂_{k+1}ξ̂_kᵀ +
-        [P_{k+1,k} 0]:
-
-            M_ij = Σ_j α_j [Σ_k tr(F_iᵀWF_jS_k) + Σ_{k∈M} tr(G_iᵀR̃_pG_jS_k)] + Θ⁻¹
-            b_i  = Σ_j α_j [Σ_k tr(F_iᵀW(C_k − F_0S_k)) + Σ_{k∈M} tr(G_iᵀR̃_p(z_kξ̂_kᵀ − G_0S_k))]
-                   + Θ⁻¹θ_0
-
-        Passes counted as ``smoother`` and ``covariance`` + ``kind``."""
+        """:class:`Moments` at θ′ (Shumway & Stoffer, *Time Series Analysis*, 4th ed., §6.3):
+        smoothed means ξ̂_k, S_k = E[ξ_kξ_kᵀ] = ξ̂_kξ̂_kᵀ + blockdiag(P_k, 0), E[x_{k+1}ξ_kᵀ] =
+        x̂_{k+1}ξ̂_kᵀ + [P_{k+1,k} 0]. Passes counted as ``smoother`` and ``covariance`` +
+        ``kind``."""
         pr, n = self.problem, self.model.n
         s = self.model.system(theta)
-        M, b = np.diag(pr.prior_weight).astype(float), pr.prior_weight * pr.prior_mean
-        for man, a, Rts in zip(pr.dataset.maneuvers, pr.dataset.weights, self.Rts):
+        mom = Moments(0.0, 0.0, 0.0, 0.0, {})
+        for man, a in zip(pr.dataset.maneuvers, pr.dataset.weights):
             sm = smooth(s, man, pr.x0bar, pr.P0inv, x0_known=pr.x0_known)
             pr.passes["smoother" + kind] += 1
             Ps, Plag = smoothed_covariances(s, man, self.P0)
@@ -145,27 +143,94 @@ class EMObjective(Objective):
             xi = np.hstack([sm.x, man.u])                           # ξ̂_k
             C = sm.x[1:].T @ xi[:-1]                                # dynamics, k < N − 1
             C[:, :n] += Plag.sum(axis=0)
-            _add_block(M, b, a, self.F, self.W, xi[:-1], Ps[:-1], C, self.F0)
-            pat = man.patterns[0]
-            for q_, Rt in enumerate(Rts):                           # measurements, per pattern
+            mom.T += a * (man.N - 1)
+            mom.S = mom.S + a * second_moment(xi[:-1], Ps[:-1])
+            mom.C = mom.C + a * C
+            mom.X = mom.X + a * second_moment(sm.x[1:], Ps[1:])
+            pat, masks = man.patterns
+            for q_, mask in enumerate(masks):                       # measurements, per pattern
                 sel = pat == q_
                 if sel.any():
-                    _add_block(M, b, a, self.G, Rt, xi[sel], Ps[sel], man.z[sel].T @ xi[sel],
-                               self.G0)
+                    z, x = man.z[sel], xi[sel]
+                    add = [a * sel.sum(), a * second_moment(x, Ps[sel]), a * (z.T @ x),
+                           a * sym(z.T @ z)]
+                    old = mom.patterns.setdefault(mask.tobytes(), [mask] + [0.0] * 4)
+                    old[1:] = [o + d for o, d in zip(old[1:], add)]
+        return mom
+
+    def quadratic(self, theta, mom):
+        """(M, b) of the expected complete-data NLL ½θᵀMθ − bᵀθ in the parameters of Φ, Γu,
+        H, D at the E-step's θ′, W = (ΓwQΓwᵀ)⁺, R̃_p = R_s⁻¹ embedded:
+
+            M_ij = Σ tr(F_iᵀWF_jS) + Σ_p tr(G_iᵀR̃_pG_jS_p) + Θ⁻¹
+            b_i  = Σ tr(F_iᵀW(C − F_0S)) + Σ_p tr(G_iᵀR̃_p(Cz_p − G_0S_p)) + Θ⁻¹θ_0"""
+        pr, s = self.problem, self.model.system(theta)
+        M, b = np.diag(pr.prior_weight).astype(float), pr.prior_weight * pr.prior_mean
+        W = self.W if self.W is not None else process_weight(s.Gamma_w, s.Q)[0]
+        _add_block(M, b, self.F, W, mom.S, mom.C, self.F0)
+        pats = list(mom.patterns.values())
+        Rts = pattern_matrices(np.zeros((s.R.shape[0], 1)), s.R,
+                               np.array([p_[0] for p_ in pats]))[2]
+        for (_, _, Sp, Cz, _), Rt in zip(pats, Rts):
+            _add_block(M, b, self.G, Rt, Sp, Cz, self.G0)
         M = 0.5 * (M + M.T)
         if not (np.all(np.isfinite(M)) and np.all(np.isfinite(b))):
             raise ObjectiveError("E-step not finite")
         return M, b
 
+    def noise_statistics(self, theta, mom):
+        """(Q's, R's) [(mask, n, E)] at the system of θ: E = Γw⁺ΣE[εεᵀ]Γw⁺ᵀ for the state
+        increments ε (w_k = Γw⁺ε_k, Γw of full column rank), ΣE[ννᵀ] per pattern for R."""
+        s = self.model.system(theta)
+        dyn, meas = mom.residuals(np.hstack([s.Phi, s.Gamma_u]), np.hstack([s.H, s.D]))
+        Qs = ([(np.ones(s.Q.shape[0], bool), mom.T, sym(self.Gw_pinv @ dyn @ self.Gw_pinv.T))]
+              if self.Gw_pinv is not None else [])
+        return Qs, meas
+
+    def noise_gradient(self, theta, mom):
+        """The noise parameters' part of ∇J by Fisher's identity: ⟨∂E/∂Q, ∂Q/∂θ_i⟩ +
+        ⟨∂E/∂R, ∂R/∂θ_i⟩ (:func:`idbench.em_noise.covariance_gradient`), 0 without them."""
+        if not self.blocks:
+            return np.zeros(self.p)
+        s, (Qs, Rs) = self.model.system(theta), self.noise_statistics(theta, mom)
+        g = np.tensordot(self.dR, covariance_gradient(s.R, Rs), 2)
+        return g + (np.tensordot(self.dQ, covariance_gradient(s.Q, Qs), 2) if Qs else 0.0)
+
+    def ecm_step(self, point, lo, hi):
+        """One ECM step (Meng & Rubin 1993) from the E-step at ``point``: θ of Φ, Γu, H, D by
+        :func:`m_step` (Q, R held), then Q and R in closed form given it
+        (:func:`idbench.em_noise.block_step`)."""
+        x, dyn = point.x.copy(), ~self.noise
+        M, b = point.data["M"], point.data["b"]
+        if dyn.any():
+            x[dyn] = m_step(M[np.ix_(dyn, dyn)], b[dyn], x[dyn], lo[dyn], hi[dyn])
+        return self.noise_step(x, point.data["moments"], lo, hi)
+
+    def noise_step(self, x, mom, lo, hi):
+        """The noise parameters of x at the maximizer of the expected complete-data
+        likelihood given x's Φ, Γu, H, D and the E-step's moments (docs/methods.md §12)."""
+        if self.blocks:
+            stats = dict(zip("QR", self.noise_statistics(x, mom)))
+            for bl in self.blocks:
+                x = block_step(bl, x, stats[bl.key], lo, hi)
+        return x
+
     def observed_information(self, theta):
-        """I_obs by central differences of the gradient Mθ − b (2p E-steps)."""
-        def gradient(th):
+        """I_obs by central differences of the exact gradient (2p E-steps), a noise
+        parameter's step relative to the size of its block."""
+        scale = np.ones(self.p)
+        for bl in self.blocks:
+            scale[np.unique(bl.par)] = min(1.0, float(np.max(np.abs(theta[bl.par]))))
+
+        def gradient(phi):
+            th = phi * scale
             try:
-                M, b = self.e_step(th, kind="_hessian")
+                mom = self.e_step(th, kind="_hessian")
+                M, b = self.quadratic(th, mom)
+                return (M @ th - b + self.noise_gradient(th, mom)) * scale
             except FAILURES:
                 return np.full(self.p, np.nan)
-            return M @ th - b
-        return hessian_by_differences(gradient, theta)
+        return hessian_by_differences(gradient, theta / scale) / np.outer(scale, scale)
 
     def initial_states(self, point):
         """x̂_0 of every maneuver, kept with the answer by :meth:`ExpectationMaximization.fit`."""
@@ -199,7 +264,7 @@ def remaining_decrease(previous, last):
 class ExpectationMaximization(Method):
     name = "em"
     summary = ("EM (Shumway–Stoffer): smoothed moments, exact M-step for parameters affine "
-               "in Phi, Gamma_u, H, D; Q, R fixed; exact likelihood")
+               "in Phi, Gamma_u, H, D, closed-form Q, R (ECM); exact likelihood")
     options = {}
 
     def objective(self, problem, options):
@@ -222,7 +287,7 @@ class ExpectationMaximization(Method):
         converged, message, it, last = False, f"reached max_iter = {max_iter}", 0, math.nan
         while it < max_iter:
             try:
-                new = obj.evaluate(m_step(point.data["M"], point.data["b"], point.x, lo, hi))
+                new = obj.evaluate(obj.ecm_step(point, lo, hi))
             except FAILURES as exc:
                 message = f"EM step failed at iteration {it + 1}: {exc}"
                 break
