@@ -31,7 +31,7 @@ from .scenario import (MANIFEST, PAPER_METHODS, bench_settings, digest, load,
 from .simulate import find_scenario, simulate_outputs
 
 RUN_COLUMNS = ["scenario", "variant", "method", "seed", "converged", "iterations", "cost",
-               "cpu_total_s", "cpu_gradient_s", "gradient_passes"]
+               "cpu_total_s", "cpu_gradient_s", "gradient_passes", "optimality"]
 ESTIMATE_COLUMNS = ["scenario", "variant", "method", "seed", "parameter", "estimate", "crb",
                     "truth", "crb_method"]
 RATIO_COLUMNS = ["scenario", "variant", "measure", "method", "baseline", "ratio",
@@ -93,7 +93,8 @@ def rows_for(scenario, variant, method, seed, model, result, cpu_total,
     # a variant may add parameters (e.g. noise covariances) with their own true values
     truth = model.theta_true if model.theta_true is not None else scenario.truth.theta_true
     run = key + [bool(result.converged), result.iterations, result.cost, cpu_total,
-                 cpu_gradient, result.gradient_passes]
+                 cpu_gradient, result.gradient_passes,
+                 float(getattr(result, "optimality", math.nan))]
     crb_method = getattr(result, "crb_method", "")
     est = [key + [n, e, c, t, crb_method] for n, e, c, t in
            zip(model.names, result.estimates, result.crb,

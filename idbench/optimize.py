@@ -286,12 +286,15 @@ def quasi_newton(evaluate, theta0, max_iter, tol, bounds=None, iteration=None,
     return QuasiNewtonRun(theta, f, g, Hk, trace, it, converged, message, updates)
 
 
-def hessian_by_differences(gradient, theta, rel_step=1e-5):
-    """∇²J by central differences of the exact gradient (2p gradient evaluations)."""
+def hessian_by_differences(gradient, theta, rel_step=1e-5, floor=1e-3):
+    """∇²J by central differences of the exact gradient (2p gradient evaluations), steps
+    h_j = rel_step·max(|θ_j|, floor): relative to the parameter, so that a small one (a
+    noise variance of 1e-5, say) is not stepped by its own size — which overstates the
+    curvature of ½ln r + e²/2r several times and makes its CRB too small."""
     p = theta.size
     Hs = np.zeros((p, p))
     for j in range(p):
-        h = rel_step * max(1.0, abs(theta[j]))
+        h = rel_step * max(floor, abs(theta[j]))
         e = np.zeros(p)
         e[j] = h
         Hs[:, j] = (gradient(theta + e) - gradient(theta - e)) / (2 * h)
@@ -299,19 +302,25 @@ def hessian_by_differences(gradient, theta, rel_step=1e-5):
 
 
 def inverse_hessian_guess(hess):
-    """(∇²J + μI)⁻¹ with the smallest μ ≥ 0 (0, then 1e-8·max|diag| ×10 …) that makes it
-    positive definite (Cholesky) — a starting H for the quasi-Newton method."""
+    """A starting H for the quasi-Newton method: ∇²J⁻¹ where ∇²J is positive definite
+    (Cholesky), else V|Λ|⁻¹Vᵀ from ∇²J = VΛVᵀ with |λ| floored at 1e-8·max|λ| — the
+    absolute-value modification (Nocedal & Wright §3.4): a direction of negative curvature
+    keeps its scale instead of the whole matrix being damped by its most negative
+    eigenvalue (which stalls well-scaled parameters when others, e.g. noise variances, are
+    badly scaled)."""
     from scipy.linalg import cho_factor, cho_solve
     hess = 0.5 * (hess + hess.T)
-    scale = max(float(np.max(np.abs(np.diag(hess)))), 1e-300)
-    mu = 0.0
-    for _ in range(40):
-        try:
-            c = cho_factor(hess + mu * np.eye(hess.shape[0]))
-            return cho_solve(c, np.eye(hess.shape[0]))
-        except np.linalg.LinAlgError:
-            mu = 1e-8 * scale if mu == 0.0 else 10.0 * mu
-    return np.eye(hess.shape[0]) / scale
+    try:
+        return cho_solve(cho_factor(hess), np.eye(hess.shape[0]))
+    except np.linalg.LinAlgError:
+        pass
+    if not np.all(np.isfinite(hess)):
+        scale = np.nanmax(np.abs(np.diag(hess[np.isfinite(hess).all(axis=1)])), initial=1.0)
+        return np.eye(hess.shape[0]) / max(float(scale), 1e-300)
+    lam, V = np.linalg.eigh(hess)
+    mag = np.abs(lam)
+    mag = np.maximum(mag, 1e-8 * max(float(mag.max(initial=0.0)), 1e-300))
+    return 0.5 * ((V / mag) @ V.T + ((V / mag) @ V.T).T)
 
 
 def crb_from_information(M):

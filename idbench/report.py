@@ -223,13 +223,16 @@ def _within_3crb(res, spec):
         ok = np.isfinite(g.crb) & (g.crb > 0) & np.isfinite(g.truth)
         if not ok.any():
             continue
-        frac = np.mean(np.abs(g.estimate - g.truth)[ok] <= 3 * g.crb[ok])
-        rows.append([v, m, g.seed.nunique(), f"{frac:.3f}"])
+        z = np.abs(g.estimate - g.truth)[ok] / g.crb[ok]
+        rows.append([v, m, g.seed.nunique(), f"{np.mean(z <= 3):.3f}",
+                     f"{np.mean(z <= 1.96):.3f}"])
     if not rows:
         return []
     return [_title(spec, "within-3crb"), "",
-            _table(["variant", "method", "seeds", "within 3 CRB"], rows), ""] + \
-        _note(spec, "within-3crb")
+            "Over every identified parameter and seed; *coverage* = fraction with |θ̂ − θ| ≤ "
+            "1.96 CRB (0.95 if the bounds are right and the estimates unbiased and Gaussian).",
+            "", _table(["variant", "method", "seeds", "within 3 CRB", "coverage"], rows),
+            ""] + _note(spec, "within-3crb")
 
 
 def monte_carlo_rows(est):
@@ -553,6 +556,13 @@ def _cpu_sections(res):
     return out
 
 
+def _optimality(r):
+    """The remaining Newton step in CRB units (runs.csv ``optimality``; – if not known,
+    e.g. results written before the column existed)."""
+    v = getattr(r, "optimality", math.nan)
+    return "–" if v is None or not np.isfinite(v) else f"{v:.1e}"
+
+
 def _iterations_section(res, specs):
     runs = res.runs
     if runs is None or not len(runs):
@@ -565,7 +575,8 @@ def _iterations_section(res, specs):
         v = got.get((r.method, r.variant), got.get((r.method, None)))
         return "–" if v is None else v
     rows = [[r.scenario, r.variant, r.method, int(r.iterations), claimed(r),
-             "yes" if r.converged else "no", _fmt(r.cost), int(r.gradient_passes)]
+             "yes" if r.converged else "no", _fmt(r.cost), int(r.gradient_passes),
+             _optimality(r)]
             for _, r in first.iterrows()]
     conv = runs.groupby(["scenario", "variant", "method"]).converged.mean()
     return ["## Iterations to convergence (first seed)", "",
@@ -576,7 +587,7 @@ def _iterations_section(res, specs):
             "the exact curvature. *passes per gradient*: the measured passes of the first "
             "cost-and-gradient evaluation.", "",
             _table(["scenario", "variant", "method", "iterations", "paper", "converged",
-                    "J", "passes per gradient"], rows), "",
+                    "J", "passes per gradient", "remaining step (CRB)"], rows), "",
             "Fraction of runs converged: " + ", ".join(
                 f"{k[0]} {k[2]} {k[1]} {v:.3f}" for k, v in conv.items()), ""]
 

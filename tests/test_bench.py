@@ -83,7 +83,7 @@ def test_bench_quick_writes_contract_files(tmp_path):
                  str(tmp_path)]) == 0
     expected = {
         "runs.csv": ["scenario", "variant", "method", "seed", "converged", "iterations",
-                     "cost", "cpu_total_s", "cpu_gradient_s", "gradient_passes"],
+                     "cost", "cpu_total_s", "cpu_gradient_s", "gradient_passes", "optimality"],
         "estimates.csv": ["scenario", "variant", "method", "seed", "parameter", "estimate",
                           "crb", "truth"],
         "ratios.csv": ["scenario", "variant", "measure", "method", "baseline", "ratio",
@@ -109,10 +109,16 @@ def test_bench_quick_writes_contract_files(tmp_path):
     passes = {r["method"]: int(r["gradient_passes"]) for r in runs}
     # the measured cost of the first cost-and-gradient evaluation (augmented smoother with
     # the smoothed start: 3 per maneuver)
-    # Newton: the first evaluation is the trial's smoothing pass + the tangent pass's own
+    # Newton: the first evaluation is the trial's smoothing pass + the tangent pass's own,
+    # and as the scalar example's Hessian is indefinite at the start (docs/methods.md §5)
+    # a second pair for the Gauss–Newton matrix
     assert passes == {"smoothing-id": 1, "filter-error-ml": 3, "augmented-smoother": 3,
-                      "smoothing-ml": 1, "smoothing-id/newton": 2,
+                      "smoothing-ml": 1, "smoothing-id/newton": 4,
                       "filter-error-ml/adjoint": 2}
+    # the remaining Newton step at the answer: below 1e-3 CRB where stop=optimal converged
+    newton = [r for r in runs if r["method"] == "smoothing-id/newton"]
+    assert newton and all(r["converged"] == "True" and float(r["optimality"]) < 1e-3
+                          for r in newton)
     with open(tmp_path / "table1.csv") as fh:
         t1 = list(csv.DictReader(fh))
     paper = [r for r in t1 if r["method"] in ("smoothing-id", "filter-error-ml",
