@@ -86,12 +86,17 @@ def run_cell(cell):
     return rows_for(scenario, cell.variant, cell.method, cell.seed, model, result, cpu)
 
 
+def truth_of(scenario, model):
+    """The true θ of the identified model: its own true values where the variant adds
+    parameters (e.g. noise variances), else the scenario's."""
+    return model.theta_true if model.theta_true is not None else scenario.truth.theta_true
+
+
 def rows_for(scenario, variant, method, seed, model, result, cpu_total,
              cpu_gradient=math.nan):
     """The rows of one fit: runs, estimates, trace, initial_states."""
     key = [scenario.name, variant, method, seed]
-    # a variant may add parameters (e.g. noise covariances) with their own true values
-    truth = model.theta_true if model.theta_true is not None else scenario.truth.theta_true
+    truth = truth_of(scenario, model)
     run = key + [bool(result.converged), result.iterations, result.cost, cpu_total,
                  cpu_gradient, result.gradient_passes,
                  float(getattr(result, "optimality", math.nan))]
@@ -190,7 +195,7 @@ def _continuous_A(model, theta):
 def modes_rows(scenario, variant, model, fits):
     """Eigenvalues of A (continuous time) for the truth, the start values and each method's
     estimate: oscillatory pairs as (ω, ζ), real poles as (−λ, nan)."""
-    models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
+    models = {"truth": truth_of(scenario, model), "start": model.theta0, **fits}
     rows = []
     for label, theta in models.items():
         for lam in np.linalg.eigvals(_continuous_A(model, theta)):
@@ -209,7 +214,7 @@ def validation_rows(scenario, variant, model, fits, seed):
     data = scenario.simulate(seed, which="validation")
     outputs = bench_settings(scenario).get("validation_outputs", list(model.outputs))
     idx = [model.outputs.index(o) for o in outputs]
-    models = {"truth": scenario.truth.theta_true, "start": model.theta0, **fits}
+    models = {"truth": truth_of(scenario, model), "start": model.theta0, **fits}
     rows = []
     for man in data.maneuvers:
         series = {"data": np.where(man.mask, man.z, np.nan)}

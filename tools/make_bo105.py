@@ -30,8 +30,33 @@ REPORT_INTRO = ("Truth = the paper's Smoothing column (Tables 2–3); start = th
                 "paper's numbers.")
 PAPER_CLAIM = ("per_iteration_cpu_ratio smoothing-id/filter-error-ml (BO-105; ML without "
                "initial conditions)")              # a row of reference/paper_claims.csv
+Q_DIAG = [0.04, 0.04, 0.04, 0.0004, 0.0004, 0.0004]   # held force/moment disturbances
+R_DIAG = [0.01, 0.01, 0.01, 2.5e-5, 2.5e-5, 2.5e-5, 1.2e-5, 1.2e-5, 0.0025, 0.0025, 0.0025]
+NOISE_START = 4.0     # the noise-estimated variant starts every variance at 4× its truth
 SENSORS = {"k_u": (1.0, 0.98), "k_v": (1.0, 1.03), "k_w": (1.0, 1.02),
            "b_p": (0.0, 0.004), "b_q": (0.0, -0.003)}   # (start, truth)
+
+
+def noise_variant():
+    """The variant with the 11 measurement-noise variances as parameters (R unknown, Q kept):
+    only the likelihood methods run (J* has no minimum in R). Q is not in it: on these four
+    15-s maneuvers the likelihood's maximum in the disturbance variances sits on q = 0 for
+    some of them (measured), so they are not determined by the data."""
+    names = [f"r_{o}" for o in OUTPUTS]
+    pars = "\n".join(f"parameters.{k} = {{ initial = {NOISE_START * v!r}, true = {v!r}, "
+                     "lower = 0.0 }" for k, v in zip(names, R_DIAG))
+    return ("# noise-estimated: R's 11 variances estimated with the 58 parameters, from 4× "
+            "their truth;\n# smoothing-ml's H_0 is the inverse Hessian at the start "
+            "(absolute-value modified where\n# indefinite): from H_0 = I the variances, "
+            "1e4 times smaller than the derivatives, barely move.\n"
+            "[variants.noise-estimated]\n"
+            'bench.methods = ["smoothing-ml", "filter-error-ml/adjoint"]\n'
+            'bench.options.smoothing-ml = { initial_hessian = "differences", max_iter = 300 }\n'
+            'bench.options."filter-error-ml/adjoint" = { gradient = "adjoint", max_iter = 300 }\n'
+            "noise.R = { diag = [" + ", ".join(f'"{k}"' for k in names) + "] }\n" + pars)
+
+
+NOISE_VARIANT = noise_variant()
 
 
 def main():
@@ -114,8 +139,8 @@ H = {mat(H)}
 D = {mat(D)}
 
 [noise]
-Q = {{ diag = [0.04, 0.04, 0.04, 0.0004, 0.0004, 0.0004] }}
-R = {{ diag = [0.01, 0.01, 0.01, 2.5e-5, 2.5e-5, 2.5e-5, 1.2e-5, 1.2e-5, 0.0025, 0.0025, 0.0025] }}
+Q = {{ diag = {Q_DIAG!r} }}
+R = {{ diag = {R_DIAG!r} }}
 
 [initial_state]
 mean = {[0.0] * n!r}
@@ -185,6 +210,8 @@ gradient = "adjoint"
 
 [variants.x0-estimated.bench.options.filter-error-ml]
 estimate_initial_state = true
+
+''' + NOISE_VARIANT + '''
 
 # What `idbench report` shows for this scenario, beside the CPU ratios, timings and
 # iteration counts every scenario gets. Claims: rows of idbench/reference/paper_claims.csv.
