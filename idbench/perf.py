@@ -10,7 +10,10 @@
   flop count (:func:`flops`), the floor that count implies at the machine's single-core
   peak (one large single-threaded DGEMM, :func:`peak_flops`) and the fraction of that peak
   reached; the steady smoother's peak memory measured in a child process
-  (:func:`peak_memory`).
+  (:func:`peak_memory`); with JAX installed (``idbench[jax]``) the peer rows jax-ml-exact,
+  jax-ml-steady, jax-jstar-steady on BO-105 (:mod:`idbench.jax_peer`: value_and_grad of the
+  same costs, checked against idbench's rows; compile seconds and XLA's buffer estimate in
+  the columns compile_s, temp_mb, compilation excluded from ``seconds``).
 
 Timing protocol of :mod:`idbench.timing` (as the campaigns): process CPU, BLAS pinned to
 one thread, compiled first (a warm-up on a short record), repeats interleaved across
@@ -34,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from . import timing
+from . import jax_peer, timing
 from .data import Dataset, Maneuver, make_maneuver
 from .io import atomic_write, save_figure, write_table
 from .method import get_method
@@ -46,12 +49,14 @@ BO105 = "bo105-3211"
 SCALAR = "scalar-doublet"
 PERF_COLUMNS = ["implementation", "n", "m", "nu", "p", "N", "seconds", "peak_mb", "flops",
                 "fraction_of_peak", "extrapolated", "floor_s", "q25_s", "q75_s", "repeats",
-                "baseline_mb", "model"]
+                "baseline_mb", "model", "compile_s", "temp_mb"]
 SCALING_COLUMNS = ["study", "method", "n", "p", "N", "seconds", "q25_s", "q75_s", "repeats"]
 IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
                    "filter-error-ml-adjoint", "filter-error-ml-adjoint-exact",
                    "smoothing-ml-steady", "smoothing-ml", "augmented-smoother",
                    "statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
+JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
+JAX_MEMORY_LIMIT = 4e9     # B: a JAX row whose XLA buffers would exceed this is extrapolated
 SIZES = (1000, 10000, 100000, 1000000)
 QUICK_SIZES = (10000,)
 MEMORY_SIZES = SIZES           # steady smoother, BO-105, each in its own child process
@@ -325,6 +330,44 @@ def time_calls(calls, counts):
         return timing.interleaved({k: (calls[k], ()) for k in counts}, counts)
 
 
+def _jax_warm_up(model, man):
+    """{JAX label: CPU s per sample} of one compiled call on a short record (compiled
+    first), the budget's first prediction."""
+    peer = jax_peer.Peer(model, man)
+    pred = {}
+    with timing.one_thread():
+        for k in peer.labels:
+            peer.compile(k)
+            peer.call(k)
+            pred[k] = timing.cpu_seconds(lambda k=k: peer.call(k)) / man.N
+    return pred
+
+
+def _jax_calls(model, man, calls, budget):
+    """The JAX peer on one record (jax_peer): {label: call, or None where not run} and
+    {label: (compile CPU s, XLA temporary MB)}. ``budget`` {label: True where its predicted
+    time is within the budget}: only those are compiled; a compiled one whose buffers exceed
+    JAX_MEMORY_LIMIT is not run. The matrices are checked equal to idbench's (1e-10), and
+    each run label's cost and gradient to those of its idbench row (jax_peer.REFERENCE,
+    1e-8 relative): AssertionError otherwise."""
+    peer = jax_peer.Peer(model, man)
+    peer.check_system()
+    out, info = {}, {}
+    with timing.one_thread():
+        for k in peer.labels:
+            out[k] = None
+            if not budget.get(k):
+                continue
+            seconds = peer.compile(k)
+            info[k] = (seconds, peer.memory[k] / 2 ** 20)
+            if not peer.memory[k] <= JAX_MEMORY_LIMIT:
+                continue
+            J, g = calls[jax_peer.REFERENCE[k]]()
+            peer.check(k, J, g)
+            out[k] = lambda k=k: peer.call(k)
+    return out, info
+
+
 def _exact_steps(model, man):
     from .smoother import backward_pass, pattern_matrices
     s = model.system(model.theta0)
@@ -413,19 +456,29 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
             timing.warm_up({k: (f, ()) for k, f in warm.items()})
             for k, f in warm.items():
                 pred[k] = timing.cpu_seconds(f) / WARMUP_N   # s per sample
+        use_jax = label == "bo105" and jax_peer.available()
+        if use_jax:
+            pred.update(_jax_warm_up(model, record(WARMUP_N)))
         last = {}
         for N in sizes:
             man = record(N)
             calls = _calls(model, man)
+            jax_info = {}
+            if use_jax:
+                peer_calls, jax_info = _jax_calls(model, man, calls, {
+                    k: pred[k] * N <= single for k in JAX_IMPLEMENTATIONS})
+                calls.update(peer_calls)
             E = _exact_steps(model, man)
             counts = {}
             for k in calls:
                 t = pred[k] * N
-                if t <= single:
+                if t <= single and calls[k] is not None:
                     counts[k] = max(1, min(R, int(total / max(t, 1e-9))))
             if progress:
                 print(f"perf: {label} N = {N}: " + ", ".join(
-                    f"{k} ×{c}" for k, c in counts.items()), flush=True)
+                    f"{k} ×{c}" for k, c in counts.items()) + "".join(
+                    f"; {k} compiled in {c:.1f} s ({mb:.0f} MB)"
+                    for k, (c, mb) in jax_info.items()), flush=True)
             samples = time_calls(calls, counts)
             for k in calls:
                 f = flops(k, d, N, E)
@@ -440,7 +493,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
                     extrap, reps = True, 0
                 rows.append([k, d["n"], d["m"], d["nu"], d["p"], N, med, math.nan, f,
                              f / (med * peak), extrap, f / peak, q25, q75, reps, math.nan,
-                             label])
+                             label, *jax_info.get(k, (math.nan, math.nan))])
             del man, calls
     mem = {}
     for N in memory_sizes:
@@ -476,7 +529,7 @@ def _figure(path, rows, peak):
     colors = dict(zip(IMPLEMENTATIONS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for ax, (label, title) in zip(axes, panels):
         sel = [r for r in rows if r[16] == label]
-        for impl in IMPLEMENTATIONS:
+        for impl in IMPLEMENTATIONS + JAX_IMPLEMENTATIONS:
             pts = sorted((r[5], r[6], r[10]) for r in sel if r[0] == impl)
             if not pts:
                 continue
@@ -484,7 +537,8 @@ def _figure(path, rows, peak):
             ext = [(N, t) for N, t, e in pts if e]
             c = colors.get(impl)
             if meas:
-                ax.plot(*zip(*meas), "o-", color=c, label=impl)
+                ax.plot(*zip(*meas), "s-." if impl in JAX_IMPLEMENTATIONS else "o-", color=c,
+                        label=impl)
             if ext:
                 link = ([meas[-1]] if meas else []) + ext
                 ax.plot(*zip(*link), "--", color=c, alpha=0.7)
@@ -529,7 +583,7 @@ def summary(rows, peak, peak_n=PEAK_N):
              f"## BO-105 (n = 12, m = 11, nu = 5, p = 58) at N = {N:,}", "",
              "| implementation | seconds | extrapolated | flops | floor s | fraction of peak |",
              "|---|---|---|---|---|---|"]
-    for impl in IMPLEMENTATIONS:
+    for impl in IMPLEMENTATIONS + JAX_IMPLEMENTATIONS:
         r = get(impl)
         if r:
             flop = (f"{r[8]:.3g} | {r[11]:.3g} | {100 * r[9]:.2f} %" if math.isfinite(r[8])
@@ -611,6 +665,8 @@ def summary(rows, peak, peak_n=PEAK_N):
     if ml and adj:
         lines.append(f"| sensitivity ML / adjoint ML (the paper's baseline vs ML at its best) | "
                      f"{ml[6] / adj[6]:.0f}× | — | — |")
+    jax_lines = _jax_goals(rows, Ns, N, lines, notes, fmt)
+    lines += jax_lines
     lines += ["", "## Why the numbers are what they are", "",
               "- The steady-state smoother runs two true recursions (backward y ← F y + d, "
               "forward x̂ ← A_s x̂ + g): one 12×12 product per sample each, latency-bound "
@@ -629,6 +685,53 @@ def summary(rows, peak, peak_n=PEAK_N):
     if notes:
         lines += ["", "## Misses", ""] + notes
     return "\n".join(lines) + "\n"
+
+def _jax_goals(rows, Ns, N, lines, notes, fmt):
+    """The JAX peer's goals (appended to ``lines``, misses to ``notes``) and its section of
+    perf.md (returned): every measured N side by side with the idbench row of the same cost
+    and gradient; one line when JAX is not installed."""
+    get = lambda impl, n_: _pick(rows, impl, "bo105", n_)
+    if not any(r[0] in JAX_IMPLEMENTATIONS for r in rows):
+        return ["", "## JAX peer", "", jax_peer.MISSING if not jax_peer.available() else
+                "JAX rows not measured in this run."]
+
+    def tag(*rs):
+        return " (extrapolated)" if any(r[10] for r in rs) else ""
+    for n_ in [n_ for n_ in Ns if n_ >= 100000] or [N]:
+        si, jx = get("smoothing-id-steady", n_), get("jax-jstar-steady", n_)
+        if si and jx:
+            x = jx[6] / si[6]
+            lines.append(f"| JAX J* steady / steady smoothing pass, N = {n_:,} | {x:.2f}×"
+                         f"{tag(si, jx)} | ≥ 3× at N ≥ 1e5 | {fmt(x >= 3)} |")
+            if x < 3:
+                notes.append(f"- JAX J* steady at N = {n_:,}: the smoothing pass is {x:.2f}× "
+                             "ahead, short of 3×.")
+    for impl, what in (("filter-error-ml-adjoint", "steady"),
+                       ("filter-error-ml-adjoint-exact", "exact")):
+        mine, jx = get(impl, N), get(jax_peer.LABELS[0 if what == "exact" else 1], N)
+        if mine and jx:
+            x = mine[6] / jx[6]
+            lines.append(f"| adjoint ML / JAX ML, {what} (same cost and gradient) | {x:.2f}×"
+                         f"{tag(mine, jx)} | ≤ 1× | {fmt(x <= 1)} |")
+            if x > 1:
+                notes.append(f"- adjoint ML, {what}: {x:.2f}× JAX's time on the same cost.")
+    out = ["", "## JAX peer", "",
+           "`jax.value_and_grad` of the same costs on the same parameterization (idbench."
+           "jax_peer: float64, XLA on one thread, compiled ahead of time; compilation is "
+           "not in `seconds`). The matrices are checked equal to idbench's (1e-10) and each "
+           "cost and gradient to its idbench row's (1e-8 relative) at every measured N.", "",
+           "| JAX row | N | seconds | compile s | XLA buffers MB | idbench row (same cost) "
+           "| idbench s | JAX / idbench |", "|---|---|---|---|---|---|---|---|"]
+    for impl in JAX_IMPLEMENTATIONS:
+        for n_ in Ns:
+            jx, ref = get(impl, n_), get(jax_peer.REFERENCE[impl], n_)
+            if jx and ref:
+                comp = f"{jx[17]:.1f}" if jx[17] == jx[17] else "–"
+                mb = f"{jx[18]:.0f}" if jx[18] == jx[18] else "–"
+                out.append(f"| {impl} | {n_:,} | {jx[6]:.4g}{tag(jx)} | {comp} | {mb} | "
+                           f"{ref[0]} | {ref[6]:.4g}{tag(ref)} | {jx[6] / ref[6]:.2f} |")
+    return out
+
 
 def scaling(ps=(2, 5, 10, 20, 40, 58), N=1000, Ns=(250, 1000, 4000), p_for_N=20,
             methods=("smoothing-id", "filter-error-ml", "filter-error-ml/adjoint",

@@ -119,6 +119,7 @@ def test_bench_perf_quick_writes_all_columns(tmp_path, monkeypatch):
     monkeypatch.setattr(perf, "QUICK_SIZES", (300,))
     monkeypatch.setattr(perf, "QUICK_MEMORY_SIZES", (300,))
     monkeypatch.setattr(perf, "PEAK_N_QUICK", 400)
+    monkeypatch.setattr(perf.jax_peer, "available", lambda: False)  # tests/test_jax_peer.py
     assert main(["bench", "perf", "--quick", "--output", str(tmp_path)]) == 0
     with open(tmp_path / "perf.csv") as fh:
         reader = csv.DictReader(fh)
