@@ -30,12 +30,17 @@ class _Parser(argparse.ArgumentParser):
         return super().format_help()
 
 
-def _version():
-    from importlib.metadata import PackageNotFoundError, version
-    try:
-        return version("idbench")
-    except PackageNotFoundError:
-        return "unknown"
+class _Version(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked
+    (importlib.metadata costs every other command 20–40 ms)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import idbench
+        sys.stdout.write(f"idbench {idbench.__version__}\n")
+        parser.exit()
 
 
 def _wrap(text, indent, width=100):
@@ -87,7 +92,7 @@ def build_parser():
     raw = argparse.RawDescriptionHelpFormatter
     ap = _Parser(prog="idbench", description="identify linear state-space models; benchmark "
                  "smoothing identification against filter-error ML and augmented smoothing")
-    ap.add_argument("--version", action="version", version=f"idbench {_version()}")
+    ap.add_argument("--version", action=_Version, help="show the version and exit")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sub.add_parser("list", help="methods and scenarios found, one per line",
                    description="Print 'method NAME<TAB>SUMMARY' (or 'unavailable: REASON') "

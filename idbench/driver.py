@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError
+from numpy.linalg import LinAlgError   # scipy.linalg's is this class; importing it costs 0.1 s
 
 from .errors import InputError
 from .linalg import spd_inverse, spd_solve

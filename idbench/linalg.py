@@ -7,7 +7,6 @@ should keep them symmetric.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 
 def sym(A):
@@ -17,6 +16,7 @@ def sym(A):
 
 def spd_solve(M, B):
     """M⁻¹B for a symmetric positive definite M by Cholesky (LinAlgError otherwise)."""
+    from scipy.linalg import cho_factor, cho_solve   # here: `idbench list` needs no scipy
     return cho_solve(cho_factor(M), B)
 
 

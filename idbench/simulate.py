@@ -12,7 +12,6 @@ import numpy as np
 
 from .data import Dataset, make_maneuver, measured_inputs, model_inputs, prepare
 from .errors import InputError, quote
-from .model import model_from_dict, parse_toml
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenario files
 
@@ -80,9 +79,11 @@ class Scenario:
 
     @property
     def truth(self):
+        from .model import model_from_dict
         return model_from_dict(self.doc, self.path)
 
     def model(self, variant=None):
+        from .model import model_from_dict
         return model_from_dict(self.settings(variant), self.path)
 
     def settings(self, variant=None):
@@ -163,6 +164,7 @@ def _merge(doc, overrides):
 def find_scenario(name):
     """A scenario by name (scenarios/NAME.toml) or path; its ``path`` is absolute, so that
     whoever loads it again (a worker process, a dask worker) reads the same file."""
+    from .model import parse_toml
     path = Path(name)
     if not path.suffix and (SCENARIO_DIR / f"{name}.toml").exists():
         path = SCENARIO_DIR / f"{name}.toml"

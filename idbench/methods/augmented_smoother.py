@@ -45,10 +45,8 @@ from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
                             active_set_direction,
                             refuse_noise_parameters)
 from idbench.errors import InputError
-from idbench.kernels import augmented_linearization, propagate_cost
 from idbench.linalg import spd_solve, sym
 from idbench.method import Method, Option
-from idbench.smoother import backward_pass, forward_pass, pattern_matrices, smooth
 
 JACOBIANS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")   # the ∂X/∂θ the linearization needs
 
@@ -82,6 +80,7 @@ class AugmentedObjective(Objective):
     accept_ties = True
 
     def __init__(self, problem, options):
+        from idbench.smoother import pattern_matrices
         super().__init__(problem, options)
         refuse_noise_parameters(problem, "augmented-smoother", J_STAR_NO_NOISE)
         self.model = model = problem.model
@@ -99,6 +98,7 @@ class AugmentedObjective(Objective):
     def propagate(self, theta, x0s, ws):
         """Every maneuver propagated at θ from x_0j with w_j; J of the trajectory
         (docs/methods.md §2)."""
+        from idbench.kernels import propagate_cost
         s = self.model.system(theta)
         J = self.problem.prior_term(theta)[0]
         xs = []
@@ -116,6 +116,7 @@ class AugmentedObjective(Objective):
 
     def start_trajectory(self, theta, how):
         """Smoothing-id's smoothed trajectory at θ, or the open loop from x̄_0 with w = 0."""
+        from idbench.smoother import smooth
         pr = self.problem
         if how == "smoothed":
             system, sms = self.model.system(theta), []
@@ -132,6 +133,7 @@ class AugmentedObjective(Objective):
         """LTV system of dimension n+p about (x, w, θ) of maneuver j in full variables: Φ(k),
         [Γw; 0], the affine term as input with Γu = [I; 0], H(k), z̃_k = z_k − D u_k + H_θ(k)θ,
         per-sample W, L (idbench.kernels.augmented_linearization) and pattern (k, or −1)."""
+        from idbench.kernels import augmented_linearization
         man, Rt, (n, p) = self.mans[j], self.Rts[j], (self.model.n, self.model.p)
         N, m, pat = man.N, man.z.shape[1], man.patterns[0]
         Phis = np.zeros((max(N - 1, 1), n + p, n + p))
@@ -148,6 +150,7 @@ class AugmentedObjective(Objective):
 
     def smooth_pass(self, traj):
         """One linearize-and-smooth pass per maneuver, combined at k = 0 (module docstring)."""
+        from idbench.smoother import backward_pass, forward_pass
         pr, model, n, theta = self.problem, self.model, self.model.n, traj.theta
         system, jac = model.system(theta, jacobians=True)
         M = np.diag(pr.prior_weight).astype(float)

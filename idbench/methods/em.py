@@ -30,12 +30,10 @@ from idbench.em_noise import (Moments, block_step, covariance_gradient, noise_mo
                               process_weight, second_moment)
 from idbench.errors import InputError
 from idbench.expr import affine_form
-from idbench.kernels import rts_covariances
 from idbench.linalg import spd_solve, sym
 from idbench.method import Method
 from idbench.optimize import converged_by, hessian_by_differences, max_step
 from idbench.result import Iteration
-from idbench.smoother import kalman, pattern_matrices, smooth
 
 FAILURES = (ObjectiveError,) + NUMERICAL_FAILURES
 CRB_METHOD = "observed information: Hessian by central differences of the exact gradient"
@@ -44,6 +42,7 @@ CRB_METHOD = "observed information: Hessian by central differences of the exact 
 def smoothed_covariances(system, maneuver, P0):
     """(Cov(x_k|Z) (N, n, n), Cov(x_{k+1}, x_k|Z) (N−1, n, n)) by the RTS pass
     idbench.kernels.rts_covariances."""
+    from idbench.kernels import rts_covariances
     ok, Ps, Plag = rts_covariances(system.Phi, system.Gamma_w, system.H, system.Q, system.R,
                                    maneuver.mask, np.asarray(P0, float))
     if not ok:
@@ -110,6 +109,7 @@ class EMObjective(Objective):
         self.P0 = np.zeros((model.n,) * 2) if problem.x0_known else np.array(model.P0, float)
 
     def trial(self, x):
+        from idbench.smoother import kalman
         pr, theta = self.problem, np.asarray(x, dtype=float)
         s, J = self.model.system(theta), pr.prior_term(theta)[0]
         for man, a in zip(pr.dataset.maneuvers, pr.dataset.weights):
@@ -132,6 +132,7 @@ class EMObjective(Objective):
         smoothed means ξ̂_k, S_k = E[ξ_kξ_kᵀ] = ξ̂_kξ̂_kᵀ + blockdiag(P_k, 0), E[x_{k+1}ξ_kᵀ] =
         x̂_{k+1}ξ̂_kᵀ + [P_{k+1,k} 0]. Passes counted as ``smoother`` and ``covariance`` +
         ``kind``."""
+        from idbench.smoother import smooth
         pr, n = self.problem, self.model.n
         s = self.model.system(theta)
         mom = Moments(0.0, 0.0, 0.0, 0.0, {})
@@ -164,6 +165,7 @@ class EMObjective(Objective):
 
             M_ij = Σ tr(F_iᵀWF_jS) + Σ_p tr(G_iᵀR̃_pG_jS_p) + Θ⁻¹
             b_i  = Σ tr(F_iᵀW(C − F_0S)) + Σ_p tr(G_iᵀR̃_p(Cz_p − G_0S_p)) + Θ⁻¹θ_0"""
+        from idbench.smoother import pattern_matrices
         pr, s = self.problem, self.model.system(theta)
         M, b = np.diag(pr.prior_weight).astype(float), pr.prior_weight * pr.prior_mean
         W = self.W if self.W is not None else process_weight(s.Gamma_w, s.Q)[0]
@@ -272,6 +274,7 @@ class ExpectationMaximization(Method):
 
     def fit(self, problem, options):
         """EM's own loop on the objective (module docstring); the result by build_result."""
+        from idbench.smoother import smooth
         obj, passes, tol = self.objective(problem, options), problem.passes, options["tol"]
         (lo, hi), max_iter = problem.bounds(), options["max_iter"]
         x, before = obj.start(), sum(passes.values())

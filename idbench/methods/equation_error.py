@@ -24,12 +24,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from idbench.driver import Objective, Point, Run, build_result
 from idbench.method import Method, Option
 from idbench.optimize import crb_from_information
-from idbench.regression import Structure, build, reconstruct, weighted_lstsq, written_values
 from idbench.result import Iteration
 
 FD_STEP = 1e-6
@@ -42,6 +40,7 @@ class EquationErrorObjective(Objective):
     cost_floor = 0.0
 
     def __init__(self, problem, options):
+        from idbench.regression import Structure
         super().__init__(problem, options)
         self.st, self.weights = Structure(problem, options), None
 
@@ -53,6 +52,7 @@ class EquationErrorObjective(Objective):
 
     def stage_one(self):
         """w_r = 1/s_r² from the unweighted least squares at the start values."""
+        from idbench.regression import build, weighted_lstsq
         if self.weights is None:
             t, X, g, a = build(self.st, self.problem.model.theta0)
             sw = np.sqrt(a)
@@ -65,6 +65,7 @@ class EquationErrorObjective(Objective):
 
     def solve_psi(self, theta, data=None):
         """ψ̂ minimizing J at fixed φ and held values; returns (θ with ψ̂, data)."""
+        from idbench.regression import build, weighted_lstsq
         st, pr = self.st, self.problem
         t, X, g, a = data if data is not None else build(st, theta)
         sw = np.sqrt(a * self.stage_one()[g])
@@ -83,6 +84,7 @@ class EquationErrorObjective(Objective):
 
     def residual_vector(self, theta, data=None):
         """√(α w) e and the prior rows of all parameters: J = ½‖·‖²."""
+        from idbench.regression import build
         t, X, g, a = data if data is not None else build(self.st, theta)
         e = t - X @ np.asarray(theta)[self.st.psi_idx]
         prior = np.sqrt(self.problem.prior_weight) * (np.asarray(theta) - self.problem.prior_mean)
@@ -97,6 +99,7 @@ class EquationErrorObjective(Objective):
 
     def evaluate(self, x, curvature=True):
         """J(θ), ∇J(θ): exact in ψ (−XᵀWe + prior), central differences in φ and held."""
+        from idbench.regression import build
         st, pr = self.st, self.problem
         theta = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
         data = t, X, g, a = build(st, theta)
@@ -115,6 +118,7 @@ class EquationErrorObjective(Objective):
     def information(self, theta):
         """M = ∂eᵀW∂e + Θ⁻¹ over ψ and φ at θ, w re-estimated from the residuals at θ
         (∂e/∂ψ = −X exactly; ∂e/∂φ by central differences); (M, their indices)."""
+        from idbench.regression import build
         st, pr = self.st, self.problem
         t, X, g, a = build(st, theta)
         w = a / np.maximum(self.group_variances(t - X @ theta[st.psi_idx], g, a)[g], 1e-300)
@@ -155,6 +159,8 @@ class EquationError(Method):
 
     def fit(self, problem, options):
         """One regression (variable projection over φ); the result by build_result."""
+        from scipy.optimize import least_squares
+        from idbench.regression import reconstruct, written_values
         obj = self.objective(problem, options)
         st, model, passes = obj.st, problem.model, problem.passes
         theta0, before = model.theta0.copy(), sum(passes.values())

@@ -60,10 +60,7 @@ from __future__ import annotations
 import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
-from idbench import filtering as flt
-from idbench.adjoint import KEYS, steady_cost_gradient, tv_cost_gradient
 from idbench.errors import InputError
-from idbench.filter_ml import FAILURES, Setup, filter_pass, sensitivities, settings
 from idbench.method import Method, Option
 
 
@@ -74,6 +71,7 @@ class FilterErrorObjective(Objective):
     curvature_label = "information matrix (paper eq. 14)"
 
     def __init__(self, problem, options):
+        from idbench.filter_ml import Setup, settings
         st = settings(options)
         adjoint = (options.get("gradient") or ("sensitivity" if st.estimated else "adjoint")
                    ) == "adjoint"
@@ -107,6 +105,8 @@ class FilterErrorObjective(Objective):
     def _check_steady_filter(model):
         """The steady-state filter must exist at the start values: an input error naming
         the poles outside the unit circle otherwise."""
+        from idbench.filter_ml import FAILURES
+        from idbench import filtering as flt
         system = model.system(model.theta0)
         try:
             flt.steady_gains(system)
@@ -123,6 +123,7 @@ class FilterErrorObjective(Objective):
                               if self.extra_names else [np.zeros(0)])
 
     def trial(self, x):
+        from idbench.filter_ml import FAILURES, filter_pass
         if self.driver == "quasi-newton":
             return self.evaluate(x)
         try:
@@ -132,6 +133,7 @@ class FilterErrorObjective(Objective):
         return Point(nom.phi, nom.cost, data=nom)
 
     def evaluate(self, x, curvature=True):
+        from idbench.filter_ml import FAILURES, sensitivities
         if self.driver == "quasi-newton":
             return self.adjoint_point(np.asarray(x.x if isinstance(x, Point) else x, float))
         point = x if isinstance(x, Point) else self.trial(x)
@@ -143,6 +145,8 @@ class FilterErrorObjective(Objective):
 
     def adjoint_point(self, x):
         """J_T and its gradient by the adjoint of every maneuver's filter (module doc)."""
+        from idbench.filter_ml import FAILURES
+        from idbench.adjoint import KEYS, steady_cost_gradient, tv_cost_gradient
         pr, su, p = self.problem, self.setup, self.p
         theta = x[:p]
         try:
@@ -175,6 +179,7 @@ class FilterErrorObjective(Objective):
 
     def hessian(self, x):
         """The eq. 14 information at x (the sensitivity passes, once)."""
+        from idbench.filter_ml import FAILURES, filter_pass, sensitivities
         try:
             nom = filter_pass(self.problem, self.setup, x)
             return sensitivities(self.problem, self.setup, nom)[1]

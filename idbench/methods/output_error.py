@@ -52,13 +52,12 @@ import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.errors import InputError
-from idbench.kernels import D_D, D_GAMMA_U, D_H, D_PHI, propagate_cost, simulate_sensitivity
 from idbench.method import Method, Option
-from idbench.smoother import pattern_matrices
 
 
 def _activity(jac, p):
     """Per parameter, which of ∂Φ, ∂Γu, ∂H, ∂D are nonzero (the bits idbench.kernels.D_*)."""
+    from idbench.kernels import D_D, D_GAMMA_U, D_H, D_PHI
     act = np.zeros(p, dtype=np.int64)
     for bit, key in ((D_PHI, "Phi"), (D_GAMMA_U, "Gamma_u"), (D_H, "H"), (D_D, "D")):
         act |= np.where(np.any(jac[key].reshape(p, -1) != 0, axis=1), bit, 0)
@@ -72,6 +71,7 @@ class OutputErrorObjective(Objective):
     curvature_label = "Gauss–Newton information of the simulated outputs"
 
     def __init__(self, problem, options):
+        from idbench.smoother import pattern_matrices
         super().__init__(problem, options)
         refuse_noise_parameters(problem, "output-error", "output error has no process noise "
                                 "and holds R at the model's value")
@@ -126,6 +126,7 @@ class OutputErrorObjective(Objective):
 
     def trial(self, x):
         """J_T at φ (simulations only; one ``simulation`` pass per maneuver)."""
+        from idbench.kernels import propagate_cost
         pr, phi = self.problem, np.array(x, dtype=float)
         s = pr.model.system(phi[:self.p])
         J = pr.prior_term(phi[:self.p])[0] + self.x0_term(phi)[0]
@@ -140,6 +141,7 @@ class OutputErrorObjective(Objective):
 
     def evaluate(self, x, curvature=True):
         """(J_T, ∇J_T, M) at φ: one simulation + sensitivity sweep per maneuver."""
+        from idbench.kernels import simulate_sensitivity
         pr, p, n = self.problem, self.p, self.n
         phi = np.array(x.x if isinstance(x, Point) else x, dtype=float)
         theta = phi[:p]

@@ -22,14 +22,13 @@ from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
                             refuse_noise_parameters)
 from idbench.linalg import positive_definite
 from idbench.method import Method, Option
-from idbench.smoother import gradient_matrices, smooth
-from idbench.tangent import add_second_term, problem_hessian
 
 
 def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     """J_T(θ) = prior + Σ_j α_j J*_j and its gradient (eqs. 7, 37, 40): one smoothing pass
     per maneuver; the α-weighted G matrices are summed first, so a continuous-time model
     needs one Fréchet-adjoint call for all maneuvers and parameters."""
+    from idbench.smoother import gradient_matrices, smooth
     model = problem.model
     J, grad = problem.prior_term(theta)
     try:
@@ -83,6 +82,7 @@ class SmoothingObjective(Objective):
         parameter: a third of a Hessian's cost on BO-105 and 0.15 % of its norm), which
         :meth:`final_curvature` adds once at the answer — or, where that is not positive
         definite, the Gauss–Newton matrix (a second sweep)."""
+        from idbench.tangent import problem_hessian
         if self.curvature == "none" or not curvature:
             return self.trial(x)
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
@@ -93,12 +93,14 @@ class SmoothingObjective(Objective):
         return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
 
     def hessian(self, x):
+        from idbench.tangent import problem_hessian
         return problem_hessian(self.problem, np.asarray(x, dtype=float), self.steady,
                                gauss_newton=False).hessian
 
     def final_curvature(self, point):
         """The exact Hessian judges the answer: the point's, completed by the second
         derivatives of the model matrices."""
+        from idbench.tangent import add_second_term
         hess, G = point.data[-1]
         return add_second_term(self.problem.model, point.x[:self.p], hess, G)
 

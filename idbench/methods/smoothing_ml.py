@@ -25,7 +25,6 @@ on the same backward recursion and is not a pass through the data: it does not r
 import numpy as np
 
 from idbench.driver import Objective, ObjectiveError, Point
-from idbench.likelihood import dataset_nll
 from idbench.method import Method, Option
 
 
@@ -42,6 +41,7 @@ class LikelihoodObjective(Objective):
             for man, a in zip(problem.dataset.maneuvers, problem.dataset.weights))
 
     def evaluate(self, x, curvature=True):
+        from idbench.likelihood import dataset_nll
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
         pr = self.problem
         J, g = pr.prior_term(x)

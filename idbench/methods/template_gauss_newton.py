@@ -27,7 +27,6 @@ import numpy as np
 from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
 from idbench.errors import InputError
 from idbench.method import Method
-from idbench.smoother import pattern_matrices
 
 FAILURES = (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError)
 
@@ -38,6 +37,7 @@ class OutputErrorObjective(Objective):
     cost_floor = 0.0
 
     def __init__(self, problem, options):
+        from idbench.smoother import pattern_matrices  # here: `idbench list` stays light
         super().__init__(problem, options)
         model = problem.model
         refuse_noise_parameters(problem, "output error", "it weights by the model's fixed R")

@@ -25,7 +25,6 @@ import numpy as np
 from idbench.driver import Objective, ObjectiveError, Point
 from idbench.errors import InputError  # noqa: F401  (raise it for inputs you cannot handle)
 from idbench.method import Method, Option
-from idbench.smoother import gradient_matrices, smooth
 
 
 class TemplateObjective(Objective):
@@ -45,6 +44,7 @@ class TemplateObjective(Objective):
     def evaluate(self, x, curvature=True):
         """Cost and gradient at x (a vector, or a Point from ``trial`` whose ``data`` you may
         reuse). Raise ObjectiveError where the cost cannot be computed (never return inf)."""
+        from idbench.smoother import gradient_matrices, smooth  # here: `idbench list` stays light
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
         problem, model = self.problem, self.problem.model
         J, grad = problem.prior_term(x)
