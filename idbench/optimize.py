@@ -303,24 +303,24 @@ def hessian_by_differences(gradient, theta, rel_step=1e-5, floor=1e-3):
 
 def inverse_hessian_guess(hess):
     """A starting H for the quasi-Newton method: ∇²J⁻¹ where ∇²J is positive definite
-    (Cholesky), else V|Λ|⁻¹Vᵀ from ∇²J = VΛVᵀ with |λ| floored at 1e-8·max|λ| — the
-    absolute-value modification (Nocedal & Wright §3.4): a direction of negative curvature
-    keeps its scale instead of the whole matrix being damped by its most negative
-    eigenvalue (which stalls well-scaled parameters when others, e.g. noise variances, are
-    badly scaled)."""
+    (Cholesky), else diag(1/|∂²J/∂θ_i²|) (floored at 1e-12 of the largest): each parameter
+    on its own scale, no trust in the off-diagonal curvature of a start that is not convex.
+    Measured against the alternatives (BO-105 with its 11 noise variances, the scalar
+    example with q and r, four two-output noise fits): damping ∇²J + μI unscaled left the
+    variances (1e4 times smaller than the derivatives) where they started; the
+    absolute-value modification V|Λ|⁻¹Vᵀ sent the scalar example's q to its bound from a
+    far start; Levenberg damping in the scaled parameters took 160–300 iterations where
+    this takes 80–85 on BO-105's noise fit (though 23 against 52 on BO-105's BFGS)."""
     from scipy.linalg import cho_factor, cho_solve
     hess = 0.5 * (hess + hess.T)
     try:
         return cho_solve(cho_factor(hess), np.eye(hess.shape[0]))
-    except np.linalg.LinAlgError:
+    except (np.linalg.LinAlgError, ValueError):   # ValueError: a non-finite entry
         pass
-    if not np.all(np.isfinite(hess)):
-        scale = np.nanmax(np.abs(np.diag(hess[np.isfinite(hess).all(axis=1)])), initial=1.0)
-        return np.eye(hess.shape[0]) / max(float(scale), 1e-300)
-    lam, V = np.linalg.eigh(hess)
-    mag = np.abs(lam)
-    mag = np.maximum(mag, 1e-8 * max(float(mag.max(initial=0.0)), 1e-300))
-    return 0.5 * ((V / mag) @ V.T + ((V / mag) @ V.T).T)
+    diag = np.abs(np.diag(hess))
+    diag = np.where(np.isfinite(diag), diag, 0.0)
+    diag = np.maximum(diag, max(1e-12 * float(diag.max(initial=0.0)), 1e-300))
+    return np.diag(1.0 / diag)
 
 
 def crb_from_information(M):

@@ -46,9 +46,9 @@ def noise_variant():
     pars = "\n".join(f"parameters.{k} = {{ initial = {NOISE_START * v!r}, true = {v!r}, "
                      "lower = 0.0 }" for k, v in zip(names, R_DIAG))
     return ("# noise-estimated: R's 11 variances estimated with the 58 parameters, from 4× "
-            "their truth;\n# smoothing-ml's H_0 is the inverse Hessian at the start "
-            "(absolute-value modified where\n# indefinite): from H_0 = I the variances, "
-            "1e4 times smaller than the derivatives, barely move.\n"
+            "their truth;\n# H_0 from the Hessian at the start (its diagonal where it is "
+            "indefinite): from H_0 = I the\n# variances, 1e4 times smaller than the "
+            "derivatives, barely move.\n"
             "[variants.noise-estimated]\n"
             'bench.methods = ["smoothing-ml", "filter-error-ml/adjoint"]\n'
             'bench.options.smoothing-ml = { initial_hessian = "differences", max_iter = 300 }\n'

@@ -34,6 +34,10 @@ class LikelihoodObjective(Objective):
     def __init__(self, problem, options):
         super().__init__(problem, options)
         self.steady = options["steady_state"]
+        h0 = options.get("initial_hessian", "auto")
+        if h0 == "auto":
+            h0 = "differences" if problem.model.noise_parameters else "identity"
+        self.initial_hessian = h0
         # ½ Σ_j α_j m_j ln 2π (m_j scalar measurements) is left out of the reported cost, as
         # filter-error-ml and statsmodels-ml leave it out: all three report the same J
         self.constant = 0.5 * np.log(2 * np.pi) * sum(
@@ -74,9 +78,13 @@ class SmoothingML(Method):
         "crb": Option(str, "hessian", "Cramér–Rao bound from the Hessian of the NLL by central "
                       "differences of the exact gradient, or from the final BFGS matrix "
                       "(approximate)", ("hessian", "bfgs")),
-        "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
-                                  "or the inverse Hessian by central differences at the start",
-                                  ("identity", "differences")),
+        "initial_hessian": Option(str, "auto", "H_0 of the rank-two update: the identity, "
+                                  "or the inverse Hessian by central differences at the start "
+                                  "(2p passes); auto: that Hessian when the model has noise "
+                                  "parameters (variances orders of magnitude apart from the "
+                                  "system parameters: from the identity the search stalls or "
+                                  "runs a variance to 0), else the identity",
+                                  ("auto", "identity", "differences")),
     }
 
     def objective(self, problem, options):
