@@ -4,8 +4,9 @@ filter_error_ml.py.
 
 ``filter_pass`` runs the Kalman filter (steady state or exact time varying) on every
 maneuver at φ = [θ; x_0 per maneuver] and gives J_T; ``sensitivities`` adds ∇J_T and the
-information M of eq. 14 from one sensitivity pass per parameter and maneuver (analytic or
-by perturbed filter runs). The method file's docstring states the equations.
+information M of eq. 14 from the sensitivities of every parameter on every maneuver
+(analytic: all p in one stacked recursion, docs/methods.md §3; or p perturbed filter runs).
+The method file's docstring states the equations.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from .linalg import sym
 from .smoother import patterns
 
 CHUNK_DOUBLES = 1 << 23      # bound on the stored sensitivities per chunk (64 MB)
+SENS_CHUNK = 128             # samples per chunk of the stacked analytic sensitivities
 PERTURB_STEP = 1e-7          # relative forward-difference step of the perturbation variant
 
 FAILURES = (flt.FilterError, LinAlgError, ValueError, FloatingPointError, ZeroDivisionError)
@@ -193,9 +195,11 @@ def _embedded_blocks(Rbar, masks):
 
 
 def sensitivities(problem, setup, nom, want_info=True):
-    """∇J_T and the information M (eq. 14) at nom.phi: p sensitivity passes per maneuver."""
+    """∇J_T and the information M (eq. 14) at nom.phi: p sensitivities per maneuver — the
+    analytic ones as one stacked recursion of all p (docs/methods.md §3), the perturbation
+    variant as p perturbed filter runs."""
     st, model = setup.st, setup.model
-    p, n, m = setup.p, setup.n, setup.m
+    p = setup.p
     theta = nom.phi[:p]
     x0s = setup.x0s(nom.phi)
     system, ss = nom.system, nom.ss
@@ -204,102 +208,42 @@ def sensitivities(problem, setup, nom, want_info=True):
     _, gp = problem.prior_term(theta)
     g[:p] += gp
     M[:p, :p] += np.diag(problem.prior_weight)
-    zero = {k: np.zeros_like(getattr(system, k)) for k in _KEYS}
+    jac = dP = dRbar = pert = None
     if st.analytic:
         _, jac = model.system(theta, jacobians=True)
-        dsys_theta = [{k: np.ascontiguousarray(jac[k][i]) for k in _KEYS} for i in range(p)]
         if st.steady:
             dP, dRbar = flt.steady_derivatives(ss, system, jac)
     else:
         pert = _perturbed(setup, theta, system, ss)
-    tv = not st.steady
     for j, man in enumerate(setup.mans):
         rec = nom.recs[j]
         pat, masks = setup.pats[j]
         locs = setup.local(j)
-        Pj, N = len(locs), man.N
-        npat = masks.shape[0]
-        # per local parameter: system derivatives (analytic) or perturbed system (perturbation)
-        dx0 = np.zeros((Pj, n))
-        steps = np.ones(Pj)
-        psys, pK = [system] * Pj, [rec.get("K")] * Pj
-        dRp = np.zeros((Pj, npat, m, m))   # steady: ∂R̄_ss per pattern (riccati extras)
+        Pj = len(locs)
         if st.analytic:
-            dsys = dsys_theta + [zero] * (Pj - p)
-            if st.steady:
-                _, dK_t, dR_t = flt.pattern_gains(ss, system.H, masks, dP, jac["H"], dRbar)
-                dK = np.zeros((Pj, npat, n, m))
-                dK[:p], dRp[:p] = dK_t, dR_t
+            g_loc, M_loc, dRp = _analytic(st, setup, man, rec, pat, masks, system, ss, jac,
+                                          dP, dRbar, x0s[j], Pj, want_info)
         else:
-            base = _embedded_blocks(ss.Rbar, masks) if st.steady else None
-            for i in range(p):
-                steps[i], psys[i] = pert[i][0], pert[i][1]
-                if st.steady:
-                    pK[i] = flt.pattern_gains(pert[i][2], psys[i].H, masks)
-                    dRp[i] = (_embedded_blocks(pert[i][2].Rbar, masks) - base) / steps[i]
-        for l in range(Pj - p):
-            if st.analytic:
-                dx0[p + l, l] = 1.0
-            else:
-                steps[p + l] = PERTURB_STEP * max(1.0, abs(x0s[j][l]))
-                dx0[p + l, l] = steps[p + l]
-        # carried states
-        xs = np.tile(np.asarray(x0s[j], float), (Pj, 1))
-        if not st.analytic:
-            xs = xs + dx0
-        dxs = dx0.copy()
-        if tv:
-            Ps = np.tile(setup.P0, (Pj, 1, 1))
-            dPs = np.zeros((Pj, n, n))
-        width = m * (1 + (m if tv else 0))
-        B = max(1, min(N, CHUNK_DOUBLES // max(1, (Pj if want_info else 1) * width)))
-        eps = np.zeros((Pj, B if want_info else 0, m))
-        A = np.zeros((Pj, B if want_info and st.exact_tv else 0, m, m))
-        de = np.empty((B, m))
-        dS = np.empty((B, m, m)) if tv else None
-        buf = None
-        if not st.analytic:  # perturbed filter outputs: x̄, x̂, ν (steady) or e, Σ (time varying)
-            buf = ((np.empty((B, n)), np.empty((B, n)), np.empty((B, m))) if st.steady else
-                   (None, None, np.empty((B, m)), np.empty((B, m, m))))
-        g_loc = np.zeros(Pj)
-        M_loc = np.zeros((Pj, Pj))
-        for k0 in range(0, N, B):
-            k1 = min(N, k0 + B)
-            b = k1 - k0
-            for i in range(Pj):
-                _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys[i], pK[i],
-                                   dsys[i] if st.analytic else None,
-                                   dK[i] if st.analytic and st.steady else None, steps[i],
-                                   k0, k1, xs[i], dxs[i], Ps[i] if tv else None,
-                                   dPs[i] if tv else None, de, dS, buf)
-                if st.exact_tv:
-                    g_loc[i] += flt.whiten_tv(man.mask, rec["nu"], rec["S"], de[:b], dS[:b],
-                                              k0, eps[i, :b], A[i, :b])
-                else:
-                    g_loc[i] += flt.whiten_pattern(rec["W"], pat, rec["r"], de[:b], k0,
-                                                   eps[i, :b])
-            if want_info:
-                E = eps[:, :b].reshape(Pj, -1)
-                M_loc += E @ E.T
-                if st.exact_tv:
-                    Aw = A[:, :b].reshape(Pj, -1)
-                    M_loc += Aw @ Aw.T
+            g_loc, M_loc, dRp = _perturbation(st, setup, man, rec, pat, masks, system, ss,
+                                              pert, x0s[j], Pj, want_info)
         problem.passes["sensitivity"] += Pj
         if st.steady and not st.estimated:
             # ∂R̄ terms of the exact gradient and ½N tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) (docs/methods.md §3)
+            npat = masks.shape[0]
             r, counts, Rt = rec["r"], rec["counts"], rec["Rt"]
-            Sr = np.zeros((npat, m, m))
+            Sr = np.zeros((npat, setup.m, setup.m))
             for k in range(npat):
                 rr = r[pat == k]
                 Sr[k] = rr.T @ rr
             X = np.einsum("kab,ikbc->ikac", Rt, dRp)
-            g_loc += (-0.5 * np.einsum("ikab,kab->i", dRp, Sr)
-                      + 0.5 * np.einsum("k,ikaa->i", counts, X))
+            g_loc = g_loc + (-0.5 * np.einsum("ikab,kab->i", dRp, Sr)
+                             + 0.5 * np.einsum("k,ikaa->i", counts, X))
             if want_info:
-                M_loc += 0.5 * np.einsum("k,ikab,jkba->ij", counts, X, X)
+                M_loc = M_loc + 0.5 * np.einsum("k,ikab,jkba->ij", counts, X, X)
         alpha = setup.alphas[j]
         g[locs] += alpha * g_loc
-        M[np.ix_(locs, locs)] += alpha * M_loc
+        if want_info:
+            M[np.ix_(locs, locs)] += alpha * M_loc
         if setup.x0_prior is not None:
             blk = locs[p:]
             g[blk] += alpha * setup.x0_prior @ (x0s[j] - setup.x0bar)
@@ -309,23 +253,98 @@ def sensitivities(problem, setup, nom, want_info=True):
     return g, sym(M)
 
 
-def _sensitivity_chunk(st, setup, man, rec, pat, masks, system, psys, pK, dsys, dK, step,
-                       k0, k1, x, dx, P, dP, de, dS, buf):
-    """∂ν (and ∂Σ for the time-varying filter) of one parameter on samples k0..k1-1."""
+def _chunk(N, doubles_per_sample):
+    """Samples per chunk: at most SENS_CHUNK (cache-sized work arrays) and within the
+    CHUNK_DOUBLES memory bound."""
+    return max(1, min(N, SENS_CHUNK, CHUNK_DOUBLES // max(1, doubles_per_sample)))
+
+
+def _analytic(st, setup, man, rec, pat, masks, system, ss, jac, dP, dRbar, x0, Pj,
+              want_info):
+    """(g, M, ∂R̄ per pattern) of one maneuver from the analytic sensitivities of all Pj
+    local parameters at once (θ, then this maneuver's x_0 with ∂x̄_0 = e_l)."""
+    p, n, m = setup.p, setup.n, setup.m
+    npat = masks.shape[0]
+    extra = Pj - p
+    jac_j = {k: np.concatenate([jac[k], np.zeros((extra,) + jac[k].shape[1:])])
+             if extra else jac[k] for k in _KEYS}
+    dX0 = np.zeros((n, Pj))
+    dX0[:, p:] = np.eye(n)[:, :extra]
+    dRp = np.zeros((Pj, npat, m, m))
+    if st.steady:
+        _, dK_t, dR_t = flt.pattern_gains(ss, system.H, masks, dP, jac["H"], dRbar)
+        dK = np.zeros((Pj, npat, n, m))
+        dK[:p], dRp[:p] = dK_t, dR_t
+        chunks = flt.steady_sensitivity_chunks(system, rec["K"], dK, masks, pat, man.mask,
+                                               jac_j, man.u, rec["xbar"], rec["xhat"],
+                                               rec["nu"], dX0, _chunk(man.N, 5 * n * Pj))
+        g_loc, M_loc = flt.weigh_sensitivities(chunks, rec["r"], rec["W"], pat, want_info)
+    else:
+        w = m * (m + 1) // 2 + 3 * m if want_info and st.exact_tv else m
+        g_loc, M_loc = flt.tv_sensitivity_totals(
+            system, jac_j, man.mask, pat, man.u, man.z, x0, setup.P0, dX0, want_info,
+            _chunk(man.N, w * Pj), None if st.exact_tv else (rec["r"], rec["W"]))
+    return g_loc, M_loc, dRp
+
+
+def _perturbation(st, setup, man, rec, pat, masks, system, ss, pert, x0, Pj, want_info):
+    """(g, M, ∂R̄ per pattern) of one maneuver from p perturbed filter runs (forward
+    differences), interleaved over time chunks."""
+    p, n, m = setup.p, setup.n, setup.m
+    N, npat = man.N, masks.shape[0]
+    tv = not st.steady
+    dx0 = np.zeros((Pj, n))
+    steps = np.ones(Pj)
+    psys, pK = [system] * Pj, [rec.get("K")] * Pj
+    dRp = np.zeros((Pj, npat, m, m))   # steady: ∂R̄_ss per pattern (riccati extras)
+    base = _embedded_blocks(ss.Rbar, masks) if st.steady else None
+    for i in range(p):
+        steps[i], psys[i] = pert[i][0], pert[i][1]
+        if st.steady:
+            pK[i] = flt.pattern_gains(pert[i][2], psys[i].H, masks)
+            dRp[i] = (_embedded_blocks(pert[i][2].Rbar, masks) - base) / steps[i]
+    for l in range(Pj - p):
+        steps[p + l] = PERTURB_STEP * max(1.0, abs(x0[l]))
+        dx0[p + l, l] = steps[p + l]
+    xs = np.tile(np.asarray(x0, float), (Pj, 1)) + dx0
+    if tv:
+        Ps = np.tile(setup.P0, (Pj, 1, 1))
+    width = m * (1 + (m if tv else 0))
+    B = max(1, min(N, CHUNK_DOUBLES // max(1, (Pj if want_info else 1) * width)))
+    eps = np.zeros((Pj, B if want_info else 0, m))
+    A = np.zeros((Pj, B if want_info and st.exact_tv else 0, m, m))
+    de = np.empty((B, m))
+    dS = np.empty((B, m, m)) if tv else None
+    buf = ((np.empty((B, n)), np.empty((B, n)), np.empty((B, m))) if st.steady else
+           (None, None, np.empty((B, m)), np.empty((B, m, m))))
+    g_loc = np.zeros(Pj)
+    M_loc = np.zeros((Pj, Pj))
+    for k0 in range(0, N, B):
+        k1 = min(N, k0 + B)
+        b = k1 - k0
+        for i in range(Pj):
+            _perturbed_chunk(st, man, rec, pat, masks, psys[i], pK[i], steps[i], k0, k1,
+                             xs[i], Ps[i] if tv else None, de, dS, buf)
+            if st.exact_tv:
+                g_loc[i] += flt.whiten_tv(man.mask, rec["nu"], rec["S"], de[:b], dS[:b],
+                                          k0, eps[i, :b], A[i, :b])
+            else:
+                g_loc[i] += flt.whiten_pattern(rec["W"], pat, rec["r"], de[:b], k0,
+                                               eps[i, :b])
+        if want_info:
+            E = eps[:, :b].reshape(Pj, -1)
+            M_loc += E @ E.T
+            if st.exact_tv:
+                Aw = A[:, :b].reshape(Pj, -1)
+                M_loc += Aw @ Aw.T
+    return g_loc, M_loc, dRp
+
+
+def _perturbed_chunk(st, man, rec, pat, masks, psys, pK, step, k0, k1, x, P, de, dS, buf):
+    """∂ν (and ∂Σ for the time-varying filter) of one parameter on samples k0..k1-1 by a
+    forward difference of the filter at θ + δe_i (the filter state carried in x, P)."""
     b = k1 - k0
-    if st.analytic and st.steady:
-        flt.steady_sensitivity(system.Phi, system.H, rec["K"], masks, pat, dsys["Phi"],
-                               dsys["Gamma_u"], dsys["H"], dsys["D"], dK, man.u, rec["xbar"],
-                               rec["xhat"], rec["nu"], k0, k1, dx, de[:b])
-    elif st.analytic:
-        dcov = bool(np.any(dsys["Phi"]) or np.any(dsys["Gamma_w"]) or np.any(dsys["H"]))
-        ok = flt.tv_sensitivity(system.Phi, system.Gamma_u, system.Gamma_w, system.H,
-                                system.D, system.Q, system.R, dsys["Phi"], dsys["Gamma_u"],
-                                dsys["Gamma_w"], dsys["H"], dsys["D"], dcov, man.mask, man.u,
-                                man.z, k0, k1, x, P, dx, dP, de[:b], dS[:b])
-        if not ok:
-            raise flt.FilterError("innovation covariance not positive definite")
-    elif st.steady:
+    if st.steady:
         xb, xh, nu = buf[0][:b], buf[1][:b], buf[2][:b]
         flt.steady_filter(psys.Phi, psys.Gamma_u, psys.H, psys.D, pK, masks, pat, man.u, man.z,
                           k0, k1, x, xb, xh, nu)

@@ -13,11 +13,16 @@ Two filters:
 * **time varying** — from (x̄_0, P_0), per-channel updates in Joseph form, exact likelihood
   ½Σ(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|).
 
-Each has an analytic sensitivity filter for one parameter (one pass through the data per
-parameter); the perturbation variant reuses the filter kernels at θ + δe_i. Sensitivity
-kernels run on a time range [k0, k1) with their state carried in arrays, so a caller can
-interleave parameters over time chunks (bounded memory for the information matrix); their
-outputs are indexed k − k0, the nominal inputs absolutely.
+Each has analytic sensitivities of all p parameters at once: the sensitivity states
+stacked with the parameter index last (∂X̄ an n×p matrix, ∂P n×n×p), so that each step is
+one product of a nominal matrix with all p sensitivities (:func:`stacked_recursion` and
+:func:`steady_sensitivity_chunks` for the steady filter, :func:`tv_sensitivities` for the
+exact time-varying one: ∂P_k propagated beside P_k). The count of passes is still the
+paper's p + 1 per gradient; they are made together, in time chunks whose work arrays stay
+in cache (bounded memory for the information matrix). The perturbation variant reuses the
+filter kernels at θ + δe_i, one parameter at a time. Kernels run on a time range [k0, k1)
+with their state carried in arrays; their outputs are indexed k − k0, the nominal inputs
+absolutely.
 """
 from __future__ import annotations
 
@@ -125,52 +130,42 @@ def steady_filter(Phi, Gu, H, D, K, masks, pat, u, z, k0, k1, x, xbar, xhat, nu)
 
 
 @njit(cache=True)
-def steady_sensitivity(Phi, H, K, masks, pat, dPhi, dGu, dH, dD, dK, u, xbar, xhat, nu,
-                       k0, k1, dx, de):
-    """Sensitivity filter of one parameter for the steady-state filter (docs/methods.md §3):
+def stacked_recursion(Af, pat, force, dX, dXs):
+    """The steady sensitivity filter of all p parameters at once (docs/methods.md §3), the
+    sensitivity states stacked as an n×p matrix ∂X̄ (column i: ∂x̄/∂θ_i):
 
-        ∂ν_k = −∂H x̄_k − H∂x̄_k − ∂D u_k ;  ∂x̂_k = ∂x̄_k + ∂K_p ν_k + K_p ∂ν_k ;
-        ∂x̄_{k+1} = Φ∂x̂_k + ∂Φ x̂_k + ∂Γu u_k
+        ∂X̄_{k+1} = A_{f,s} ∂X̄_k + F_k,    A_{f,s} = Φ(I − K_sH_s),
+        F_k = ΦK_s f_k + Φ∂K_s ν_k + ∂Φ x̂_k + ∂Γu u_k,   f_k = −∂H_s x̄_k − ∂D_s u_k
 
-    ``xbar``, ``xhat``, ``nu`` are the nominal filter's (absolute index); ``dK`` (patterns,
-    n, m) the gain derivatives; ``dx`` carries ∂x̄ (∂x̄_0 = 0, or e_l for an initial-state
-    parameter). Writes ∂ν_k at de[k − k0] (0 on missing channels).
+    (∂x̂_k = ∂x̄_k + ∂K ν_k + K∂ν_k with ∂ν_k = f_k − H_s∂x̄_k substituted). One n×n by n×p
+    product per sample; ``force`` (n, B, p) holds F_k of the chunk, computed beforehand as
+    matrix products over all samples. ``Af[pat[j]]`` is sample j's A_{f,s}. ``dX`` carries
+    ∂X̄ in and out; ``dXs[:, j]`` receives ∂X̄ of sample j. Subnormal results are set to 0
+    (a decaying initial-state sensitivity would otherwise pass through them slowly).
     """
-    n = Phi.shape[0]
-    m = H.shape[0]
-    nu_ = u.shape[1]
-    dxh = np.zeros(n)
-    for k in range(k0, k1):
-        j = k - k0
-        p = pat[k]
-        if p >= 0:
-            for i in range(m):
-                if masks[p, i]:
-                    s = 0.0
-                    for l in range(n):
-                        s -= dH[i, l] * xbar[k, l] + H[i, l] * dx[l]
-                    for c in range(nu_):
-                        s -= dD[i, c] * u[k, c]
-                    de[j, i] = s
-                else:
-                    de[j, i] = 0.0
-            for i in range(n):
-                s = dx[i]
-                for a in range(m):
-                    s += dK[p, i, a] * nu[k, a] + K[p, i, a] * de[j, a]
-                dxh[i] = s
-        else:
-            for i in range(m):
-                de[j, i] = 0.0
-            for i in range(n):
-                dxh[i] = dx[i]
-        for i in range(n):
-            s = 0.0
-            for l in range(n):
-                s += Phi[i, l] * dxh[l] + dPhi[i, l] * xhat[k, l]
-            for c in range(nu_):
-                s += dGu[i, c] * u[k, c]
-            dx[i] = s
+    n, B, p = force.shape
+    tiny = np.finfo(np.float64).tiny
+    n4 = n - n % 4
+    for j in range(B):
+        A = Af[pat[j]]
+        for r in range(n):
+            for i in range(p):
+                dXs[r, j, i] = dX[r, i]
+        for r in range(n):
+            for i in range(p):
+                dX[r, i] = force[r, j, i]
+            for l in range(0, n4, 4):          # four rows per sweep of dX[r]
+                a0, a1, a2, a3 = A[r, l], A[r, l + 1], A[r, l + 2], A[r, l + 3]
+                for i in range(p):
+                    dX[r, i] += (a0 * dXs[l, j, i] + a1 * dXs[l + 1, j, i]
+                                 + a2 * dXs[l + 2, j, i] + a3 * dXs[l + 3, j, i])
+            for l in range(n4, n):
+                a0 = A[r, l]
+                for i in range(p):
+                    dX[r, i] += a0 * dXs[l, j, i]
+            for i in range(p):
+                if abs(dX[r, i]) < tiny:
+                    dX[r, i] = 0.0
 
 
 @njit(cache=True)
@@ -321,181 +316,443 @@ def tv_filter(Phi, Gu, Gw, H, D, Q, R, mask, u, z, k0, k1, x, P, e, S):
 
 
 @njit(cache=True)
-def tv_sensitivity(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dGw, dH, dD, dcov, mask, u, z,
-                   k0, k1, x, P, dx, dP, de, dS):
-    """Exact sensitivity filter of one parameter for the time-varying filter.
+def _contract(T, v, out, sign):
+    """out[a, i] += sign · Σ_l T[a, l, i] v[l] (i < T.shape[2]): a stacked derivative
+    times a vector, for all parameters."""
+    for a in range(T.shape[0]):
+        for l in range(T.shape[1]):
+            s = sign * v[l]
+            if s != 0.0:
+                for i in range(T.shape[2]):
+                    out[a, i] += s * T[a, l, i]
 
-    Re-runs the nominal recursion (``x``, ``P`` carried, as in :func:`tv_filter`) beside its
-    derivative (``dx``, ``dP`` carried; ∂P_0 = 0):
 
-        ∂e = −∂H_s x̄ − H_s∂x̄ − ∂D_s u ;  ∂Σ = ∂H_sPH_sᵀ + H_s∂PH_sᵀ + H_sP∂H_sᵀ ;
-        ∂K = (∂PH_sᵀ + P∂H_sᵀ − K∂Σ)Σ⁻¹ ;  ∂x̂ = ∂x̄ + ∂Ke + K∂e ;
-        ∂P_u = ∂P − ∂K H_sP − PH_sᵀ∂Kᵀ − K∂ΣKᵀ ;
-        ∂x̄' = ∂Φx̂ + Φ∂x̂ + ∂Γu u ;  ∂P' = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ + Φ∂P_uΦᵀ + ∂(ΓwQΓwᵀ)
+@njit(cache=True)
+def _blocks_transposed(X, out, row0):
+    """out[row0 + c, r, i] = X[r, c, i]: every parameter's n×n block transposed."""
+    n = X.shape[0]
+    for r in range(n):
+        for c in range(X.shape[1]):
+            for i in range(X.shape[2]):
+                out[row0 + c, r, i] = X[r, c, i]
 
-    (the derivative of docs/methods.md §3's steady relations without the limit). ``dcov`` False: the
-    parameter moves no covariance (∂Φ = ∂Γw = ∂H = 0), so ∂P, ∂Σ, ∂K vanish and are
-    skipped. Writes ∂e, ∂Σ at k − k0 in channel positions. Returns False if Σ is not PD.
+
+@njit(cache=True)
+def _flush(X):
+    """Subnormal entries of X (|x| < the smallest normal double) set to 0: a decaying
+    covariance passes through them, and one in a nominal matrix slows its product with all
+    p sensitivities by the processor's subnormal assists (2× on BO-105). No other value
+    changes."""
+    tiny = np.finfo(np.float64).tiny
+    F = X.reshape(X.size)
+    for i in range(F.size):
+        if F[i] != 0.0 and abs(F[i]) < tiny:
+            F[i] = 0.0
+
+
+@njit(cache=True)
+def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, dpairs, mask,
+                     u, z, k0, k1, x, P, dX, dP, exact, store, de, eps, A, g):
+    """Exact sensitivities of the time-varying filter for all p parameters at once, on
+    samples k0..k1-1 (the derivative of the Riccati recursion, docs/methods.md §3).
+
+    Runs the nominal filter (``x``, ``P`` carried, as :func:`tv_filter`) beside the stacked
+    sensitivities, the parameter index last: ∂X̄ (n, p) and ∂P (n, n, pc) for the pc
+    parameters that move a covariance (∂Φ, ∂Γw or ∂H ≠ 0; they come first, the others have
+    ∂P = 0; ``dPhi``, ``dH``, ``dGQG`` hold those pc, ``dGu``, ``dD`` all p; ``hpairs``,
+    ``dpairs`` the (channel, state) and (channel, input) pairs where some ∂H, ∂D ≠ 0). With
+    H, K, ∂H at the measured channels (zero rows / columns elsewhere), A_u = I − KH,
+    A_f = ΦA_u, w = Σ⁻¹e, v = Hᵀw, Ω = ½(Σ⁻¹ − wwᵀ):
+
+        ∂e   = −H∂X̄ − ∂H x̄ − ∂D u
+        ∂X̂  = ∂X̄ + K(∂e − ∂H Pv) + A_u(∂P v + P ∂Hᵀw)                 (= ∂X̄ + ∂K e + K∂e)
+        ∂X̄' = Φ∂X̂ + ∂Φ x̂ + ∂Γu u
+        ∂P'  = A_f∂PA_fᵀ + C + Cᵀ + ∂(ΓwQΓwᵀ),   C = (∂Φ − ΦK∂H) P_u Φᵀ
+
+    each a product of a nominal matrix with all p (or pc) sensitivities at once: ∂P' as
+    S + Sᵀ with S = [½A_f | ΦP_u]·[(A_f∂P)ᵀ; (∂Φ − ΦK∂H)ᵀ] (blockwise transposes).
+    Writes ∂e_k at de[:, k − k0] (channel positions, 0 where missing). ``exact``: adds to
+    ``g`` the gradient of the exact likelihood, Σ_k [wᵀ∂e + ⟨Ω, ∂Σ⟩] with
+    ∂Σ = H∂PHᵀ + ∂H PHᵀ + HP∂Hᵀ, so ⟨Ω, ∂Σ⟩ = ⟨HᵀΩH, ∂P⟩ + 2⟨ΩHP, ∂H⟩ where
+    HᵀΩH = ½((L⁻¹H)ᵀL⁻¹H − vvᵀ) and 2ΩHP = Kᵀ − w(Pv)ᵀ (L = chol Σ); with ``store``
+    also ε_k = L_k⁻¹∂e_k at eps[:, k − k0] (compact rows) and the upper triangle of
+    L_k⁻¹∂Σ_kL_k⁻ᵀ (the off-diagonal entries once, the diagonal /√2) in rows
+    (k − k0)·m(m+1)/2 + … of A, so that eq. 14 plus ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) is Σ εᵀε + AᵀA.
+    Subnormal entries of P, ∂P and the nominal matrices are set to 0 (:func:`_flush`).
+    Returns False if some Σ_k is not positive definite.
     """
     N = z.shape[0]
     n = Phi.shape[0]
     m = H.shape[0]
     nu_ = u.shape[1]
-    q = Gw.shape[1]
-    GQG = np.zeros((n, n))
-    dGQG = np.zeros((n, n))
-    for i in range(n):
-        for l in range(n):
-            s = 0.0
-            t = 0.0
-            for a in range(q):
-                for b in range(q):
-                    s += Gw[i, a] * Q[a, b] * Gw[l, b]
-                    t += dGw[i, a] * Q[a, b] * Gw[l, b] + Gw[i, a] * Q[a, b] * dGw[l, b]
-            GQG[i, l] = s
-            dGQG[i, l] = t
+    p = dX.shape[1]
+    pc = dP.shape[2]
+    w2 = m * (m + 1) // 2
+    c2 = np.sqrt(0.5)
+    has_dGQG = np.any(dGQG != 0.0)
+    tiny = np.finfo(np.float64).tiny
+    PhiT = np.ascontiguousarray(Phi.T)
+    GQG = np.dot(np.dot(Gw, Q), Gw.T)
+    # nominal filter, compact in the measured channels for the factorization
     idx = np.zeros(m, dtype=np.int64)
-    PHt = np.zeros((n, m))
-    dPHt = np.zeros((n, m))
     L = np.zeros((m, m))
-    dSig = np.zeros((m, m))
-    Kt = np.zeros((m, n))
-    dKt = np.zeros((m, n))
-    dSK = np.zeros((m, n))
-    ee = np.zeros(m)
-    dee = np.zeros(m)
+    Kc = np.zeros((m, n))
+    ec = np.zeros((m, 1))
     xh = np.zeros(n)
-    dxh = np.zeros(n)
-    IKH = np.zeros((n, n))
-    T = np.zeros((n, n))
     Pu = np.zeros((n, n))
+    T = np.zeros((n, n))
+    # embedded in channel positions
+    have = np.zeros(m, dtype=np.bool_)
+    Hm = np.zeros((m, n))
+    HmT = np.zeros((n, m))
+    ee = np.zeros(m)
+    PHm = np.zeros((n, m))          # P Hᵀ
+    HmP = np.zeros((m, n))          # H P
+    Sg = np.zeros((m, m))
+    Km = np.zeros((n, m))
+    KmT = np.zeros((m, n))
+    wm = np.zeros(m)
+    Hw = np.zeros((m, n))
+    HwT = np.zeros((n, m))
+    Au = np.zeros((n, n))
+    AuT = np.zeros((n, n))
+    Af = np.zeros((n, n))
+    LW = np.zeros((n, 2 * n))       # [½A_f | ΦP_u]
+    PK = np.zeros((n, m))
     KR = np.zeros((n, m))
-    dPu = np.zeros((n, n))
+    v = np.zeros(n)
+    Pv = np.zeros(n)
+    HOH = np.zeros((n, n))
+    # stacked sensitivities (3-D views for the loops, 2-D for the matrix products)
+    dP2 = dP.reshape(n, n * pc)
+    d = np.zeros((m, p))
+    e1 = np.zeros((m, pc))
+    t12 = np.zeros((m + n, p))
+    KA = np.zeros((n, m + n))
+    dxh = np.zeros((n, p))
+    hw = np.zeros((n, pc))
+    Phw = np.zeros((n, pc))
+    Y1 = np.zeros((n, n, pc))
+    Stk = np.zeros((2 * n, n, pc))
+    S = np.zeros((n, n, pc))
+    Y12, Stk2, S2 = Y1.reshape(n, n * pc), Stk.reshape(2 * n, n * pc), S.reshape(n, n * pc)
+    sz = m if store else 0
+    V1 = np.zeros((sz, n, pc))
+    V12 = V1.reshape(sz, n * pc)
+    Stq = np.zeros((n, sz, pc))
+    Lft = np.zeros((sz, n))
+    Z = np.zeros((sz, sz, pc))
+    U = np.zeros((sz, sz, pc))
+    PHw = np.zeros((n, sz))
+    chan = np.full(m, -1, dtype=np.int64)      # compact index of a measured channel
+    first = True
     for k in range(k0, k1):
         j = k - k0
         ms = 0
+        changed = first
         for i in range(m):
-            de[j, i] = 0.0
-            for l in range(m):
-                dS[j, i, l] = 0.0
             if mask[k, i]:
                 idx[ms] = i
                 ms += 1
+            if mask[k, i] != have[i]:
+                changed = True
+        if changed:                 # the embedded H of this sample's channels
+            first = False
+            for a in range(m):
+                chan[a] = -1
+            for a in range(ms):
+                chan[idx[a]] = a
+            for a in range(m):
+                have[a] = mask[k, a]
+                for l in range(n):
+                    Hm[a, l] = H[a, l] if have[a] else 0.0
+                    HmT[l, a] = Hm[a, l]
+        # -- nominal measurement update (channel positions; factor on the measured ones)
+        _flush(P)
+        _flush(x)
+        np.dot(P, HmT, PHm)
+        np.dot(Hm, P, HmP)                      # (PHᵀ)ᵀ
+        np.dot(Hm, PHm, Sg)
+        for a in range(m):
+            s = 0.0
+            if have[a]:
+                s = z[k, a]
+                for l in range(n):
+                    s -= H[a, l] * x[l]
+                for c in range(nu_):
+                    s -= D[a, c] * u[k, c]
+            ee[a] = s
+            wm[a] = 0.0
+            for l in range(n):
+                KmT[a, l] = 0.0
+                Hw[a, l] = 0.0
         if ms > 0:
             for a in range(ms):
-                i = idx[a]
-                s = z[k, i]
-                t = 0.0
-                for l in range(n):
-                    s -= H[i, l] * x[l]
-                    t -= dH[i, l] * x[l] + H[i, l] * dx[l]
-                for c in range(nu_):
-                    s -= D[i, c] * u[k, c]
-                    t -= dD[i, c] * u[k, c]
-                ee[a] = s
-                dee[a] = t
-                de[j, i] = t
-                for r_ in range(n):
-                    s = 0.0
-                    t = 0.0
-                    for l in range(n):
-                        s += P[r_, l] * H[i, l]
-                        if dcov:
-                            t += dP[r_, l] * H[i, l] + P[r_, l] * dH[i, l]
-                    PHt[r_, a] = s
-                    dPHt[r_, a] = t
-            for a in range(ms):
-                for b in range(a, ms):
-                    s = R[idx[a], idx[b]]
-                    for l in range(n):
-                        s += H[idx[a], l] * PHt[l, b]
-                    L[a, b] = s
-                    L[b, a] = s
-            if dcov:
-                for a in range(ms):
-                    for b in range(a, ms):
-                        s = 0.0
-                        for l in range(n):
-                            s += (dH[idx[a], l] * PHt[l, b] + H[idx[a], l] * dPHt[l, b]
-                                  + dH[idx[b], l] * PHt[l, a] + H[idx[b], l] * dPHt[l, a])
-                        dSig[a, b] = 0.5 * s
-                        dSig[b, a] = 0.5 * s
-                        dS[j, idx[a], idx[b]] = 0.5 * s
-                        dS[j, idx[b], idx[a]] = 0.5 * s
+                for b in range(ms):
+                    L[a, b] = Sg[idx[a], idx[b]] + R[idx[a], idx[b]]
             if not _chol(L, ms):
                 return False
             for a in range(ms):
-                for r_ in range(n):
-                    Kt[a, r_] = PHt[r_, a]
-            _lsolve(L, ms, Kt[:ms])
-            _ltsolve(L, ms, Kt[:ms])       # Kᵀ = Σ⁻¹ H_s P
-            if dcov:
-                for a in range(ms):
-                    for r_ in range(n):
-                        s = 0.0
-                        for b in range(ms):
-                            s += dSig[a, b] * Kt[b, r_]
-                        dSK[a, r_] = s             # ∂Σ Kᵀ
-                        dKt[a, r_] = dPHt[r_, a] - s
-                _lsolve(L, ms, dKt[:ms])
-                _ltsolve(L, ms, dKt[:ms])  # ∂Kᵀ = Σ⁻¹(∂PH_sᵀ + P∂H_sᵀ − K∂Σ)ᵀ
+                ec[a, 0] = ee[idx[a]]
+                for l in range(n):
+                    Kc[a, l] = HmP[idx[a], l]
+                    Hw[a, l] = H[idx[a], l]
+            _lsolve(L, ms, Kc[:ms])
+            _ltsolve(L, ms, Kc[:ms])            # Kᵀ = Σ⁻¹HP
+            _lsolve(L, ms, ec[:ms])
+            _ltsolve(L, ms, ec[:ms])            # w = Σ⁻¹e
+            _lsolve(L, ms, Hw[:ms])             # L⁻¹H (for HᵀΣ⁻¹H = (L⁻¹H)ᵀL⁻¹H)
+            for a in range(ms):
+                ia = idx[a]
+                wm[ia] = ec[a, 0]
+                for l in range(n):
+                    KmT[ia, l] = Kc[a, l]
+        for l in range(n):
+            for a in range(m):
+                Km[l, a] = KmT[a, l]
+                HwT[l, a] = Hw[a, l]
+        for r_ in range(n):
+            s = x[r_]
+            for a in range(m):
+                s += Km[r_, a] * ee[a]
+            xh[r_] = s
+        # Joseph form P_u = A_u P A_uᵀ + K R Kᵀ (as kernels.joseph_update), A_u = I − KH
+        np.dot(Km, Hm, Au)
+        for r_ in range(n):
+            for c in range(n):
+                Au[r_, c] = (1.0 if r_ == c else 0.0) - Au[r_, c]
+                AuT[c, r_] = Au[r_, c]
+        np.dot(Au, P, T)
+        np.dot(T, AuT, Pu)
+        np.dot(Km, R, KR)
+        np.dot(KR, KmT, T)
+        for r_ in range(n):
+            for c in range(r_, n):
+                s = Pu[r_, c] + T[r_, c]
+                Pu[r_, c] = s
+                Pu[c, r_] = s
+        # -- nominal matrices of the sensitivity recursion
+        np.dot(Phi, Au, Af)
+        np.dot(Phi, Pu, T)                      # ΦP_u
+        for r_ in range(n):
+            for c in range(n):
+                LW[r_, c] = 0.5 * Af[r_, c]
+                LW[r_, n + c] = T[r_, c]
+        np.dot(Phi, Km, PK)
+        np.dot(HmT, wm, v)
+        np.dot(P, v, Pv)
+        for X in (Km, KmT, PK, Au, LW):
+            _flush(X)
+        _flush(Af)
+        _flush(xh)
+        _flush(v)
+        _flush(Pv)
+        # -- ∂e = −H∂X̄ − ∂H x̄ − ∂D u; in the same pass over ∂H (its nonzero (channel,
+        #    state) pairs): e1 = ∂H Pv, hw = ∂Hᵀw and the gradient term ⟨2ΩHP, ∂H⟩
+        np.dot(Hm, dX, d)
+        for a in range(m):
+            for i in range(p):
+                d[a, i] = -d[a, i]
+        for t in range(dpairs.shape[0]):
+            a, c = dpairs[t, 0], dpairs[t, 1]
+            uc = u[k, c]
+            if have[a] and uc != 0.0:
+                for i in range(p):
+                    d[a, i] -= dD[a, c, i] * uc
+        for a in range(m):
+            for i in range(pc):
+                e1[a, i] = 0.0
+        for l in range(n):
+            for i in range(pc):
+                hw[l, i] = 0.0
+        grad = exact and ms > 0
+        for t in range(hpairs.shape[0]):
+            a, l = hpairs[t, 0], hpairs[t, 1]
+            if not have[a]:
+                continue
+            xl = -x[l]
+            pl = Pv[l]
+            wa = wm[a]
+            gs = KmT[a, l] - wa * pl if grad else 0.0      # 2ΩHP = Kᵀ − w(Pv)ᵀ
+            for i in range(pc):
+                h = dH[a, l, i]
+                d[a, i] += xl * h
+                e1[a, i] += pl * h
+                hw[l, i] += wa * h
+                g[i] += gs * h
+        for a in range(m):
+            for i in range(p):
+                de[a, j, i] = d[a, i]
+        if grad:
+            for a in range(m):
+                wa = wm[a]
+                if wa != 0.0:
+                    for i in range(p):
+                        g[i] += wa * d[a, i]
+            np.dot(HwT, Hw, HOH)                # HᵀΩH = ½(HᵀΣ⁻¹H − vvᵀ)
             for r_ in range(n):
-                s = x[r_]
-                t = dx[r_]
-                for a in range(ms):
-                    s += Kt[a, r_] * ee[a]
-                    t += Kt[a, r_] * dee[a]
-                    if dcov:
-                        t += dKt[a, r_] * ee[a]
-                xh[r_] = s
-                dxh[r_] = t
-            joseph_update(P, Kt, H, R, idx, ms, IKH, T, KR, Pu)
-            if dcov:
-                for r_ in range(n):
-                    for c in range(r_, n):
-                        s = dP[r_, c]
-                        for a in range(ms):
-                            s -= (dKt[a, r_] * PHt[c, a] + PHt[r_, a] * dKt[a, c]
-                                  + Kt[a, r_] * dSK[a, c])
-                        dPu[r_, c] = s
-                        dPu[c, r_] = s
-        else:
-            for r_ in range(n):
-                xh[r_] = x[r_]
-                dxh[r_] = dx[r_]
                 for c in range(n):
-                    Pu[r_, c] = P[r_, c]
-                    dPu[r_, c] = dP[r_, c]
+                    HOH[r_, c] = 0.5 * (HOH[r_, c] - v[r_] * v[c])
+            _flush(HOH)
+        # -- one pass over ∂P: ∂P v and the gradient term ⟨HᵀΩH, ∂P⟩
+        for r_ in range(n):
+            for i in range(p):
+                t12[m + r_, i] = 0.0
+        for r_ in range(n):
+            for c in range(n):
+                vc = v[c]
+                hs = HOH[r_, c] if grad else 0.0
+                if vc != 0.0 or hs != 0.0:
+                    for i in range(pc):
+                        y = dP[r_, c, i]
+                        t12[m + r_, i] += vc * y
+                        g[i] += hs * y
+        if grad and store:
+            # ε = L⁻¹∂e (compact rows)
+            for a in range(m):
+                for i in range(p):
+                    eps[a, j, i] = 0.0
+            for a in range(ms):
+                for i in range(p):
+                    eps[a, j, i] = d[idx[a], i]
+                for t in range(a):
+                    f = L[a, t]
+                    for i in range(p):
+                        eps[a, j, i] -= f * eps[t, j, i]
+                f = 1.0 / L[a, a]
+                for i in range(p):
+                    eps[a, j, i] *= f
+            # L⁻¹∂ΣL⁻ᵀ = S2 + S2ᵀ with S2 = ½H_w∂PH_wᵀ + L⁻¹∂H PH_wᵀ, H_w = L⁻¹H (compact
+            # rows): the first term by two products (Z[b, a, i] = its [a, b]), the second
+            # from the nonzero pairs of ∂H and one forward substitution
+            np.dot(Hw, dP2, V12)
+            _blocks_transposed(V1, Stq, 0)
+            for b in range(m):
+                for l in range(n):
+                    Lft[b, l] = 0.5 * Hw[b, l]
+            np.dot(Lft, Stq.reshape(n, m * pc), Z.reshape(m, m * pc))
+            if hpairs.shape[0] > 0:
+                for l in range(n):
+                    for b in range(ms):
+                        s = 0.0
+                        for c in range(n):
+                            s += P[l, c] * Hw[b, c]
+                        PHw[l, b] = s
+                for a in range(ms):
+                    for b in range(ms):
+                        for i in range(pc):
+                            U[a, b, i] = 0.0
+                for t in range(hpairs.shape[0]):
+                    a, l = chan[hpairs[t, 0]], hpairs[t, 1]
+                    if a >= 0:
+                        for b in range(ms):
+                            f = PHw[l, b]
+                            if f != 0.0:
+                                for i in range(pc):
+                                    U[a, b, i] += f * dH[hpairs[t, 0], l, i]
+                for a in range(ms):             # U ← L⁻¹U (rows)
+                    for t in range(a):
+                        f = L[a, t]
+                        for b in range(ms):
+                            for i in range(pc):
+                                U[a, b, i] -= f * U[t, b, i]
+                    f = 1.0 / L[a, a]
+                    for b in range(ms):
+                        for i in range(pc):
+                            U[a, b, i] *= f
+                for a in range(ms):
+                    for b in range(ms):
+                        for i in range(pc):
+                            Z[b, a, i] += U[a, b, i]
+            row = j * w2
+            for a in range(m):
+                for b in range(a, m):
+                    if b < ms:
+                        f = c2 if a == b else 1.0
+                        for i in range(pc):
+                            A[row, i] = f * (Z[b, a, i] + Z[a, b, i])
+                    else:
+                        for i in range(pc):
+                            A[row, i] = 0.0
+                    row += 1
+        elif store:
+            for a in range(m):
+                for i in range(p):
+                    eps[a, j, i] = 0.0
+            for row in range(j * w2, (j + 1) * w2):
+                for i in range(pc):
+                    A[row, i] = 0.0
+        # -- ∂X̂ = ∂X̄ + [K | A_u]·[∂e − ∂H Pv; ∂P v + P ∂Hᵀw]
+        for a in range(m):
+            for i in range(p):
+                t12[a, i] = d[a, i]
+            for i in range(pc):
+                t12[a, i] -= e1[a, i]
+        if hpairs.shape[0] > 0:
+            np.dot(P, hw, Phw)
+            for r_ in range(n):
+                for i in range(pc):
+                    t12[m + r_, i] += Phw[r_, i]
+        for r_ in range(n):
+            for a in range(m):
+                KA[r_, a] = Km[r_, a]
+            for c in range(n):
+                KA[r_, m + c] = Au[r_, c]
+        np.dot(KA, t12, dxh)
+        for r_ in range(n):
+            for i in range(p):
+                dxh[r_, i] += dX[r_, i]
         if k == N - 1:
             break
-        for r_ in range(n):
-            s = 0.0
-            t = 0.0
-            for l in range(n):
-                s += Phi[r_, l] * xh[l]
-                t += Phi[r_, l] * dxh[l] + dPhi[r_, l] * xh[l]
-            for c in range(nu_):
-                s += Gu[r_, c] * u[k, c]
-                t += dGu[r_, c] * u[k, c]
-            x[r_] = s
-            dx[r_] = t
-        covariance_predict(Phi, Pu, GQG, T, P)
-        if dcov:
-            # ∂P' = ∂Φ P_u Φᵀ + Φ P_u ∂Φᵀ + Φ ∂P_u Φᵀ + ∂(ΓwQΓwᵀ);  T = Φ P_u already
+        # -- ∂X̄' = Φ∂X̂ + ∂Φ x̂ + ∂Γu u, and ∂P' = S + Sᵀ + ∂(ΓwQΓwᵀ): S = LW·Stk with
+        #    Stk = [(A_f∂P)ᵀ; (∂Φ − ΦK∂H)ᵀ] blockwise (one pass over ∂Φ for both)
+        np.dot(Phi, dxh, dX)
+        _contract(dGu, u[k], dX, 1.0)
+        if pc > 0:
+            np.dot(Af, dP2, Y12)
             for r_ in range(n):
                 for c in range(n):
-                    s = 0.0
-                    for l in range(n):
-                        s += Phi[r_, l] * dPu[l, c]
-                    IKH[r_, c] = s          # reuse: Φ ∂P_u
+                    xc = xh[c]
+                    for i in range(pc):
+                        y = dPhi[r_, c, i]
+                        Stk[c, r_, i] = Y1[r_, c, i]
+                        Stk[n + c, r_, i] = y
+                        dX[r_, i] += xc * y
+            for t in range(hpairs.shape[0]):
+                a, l = hpairs[t, 0], hpairs[t, 1]
+                if have[a]:
+                    for r_ in range(n):
+                        f = PK[r_, a]
+                        if f != 0.0:
+                            for i in range(pc):
+                                Stk[n + l, r_, i] -= f * dH[a, l, i]
+            np.dot(LW, Stk2, S2)
             for r_ in range(n):
                 for c in range(r_, n):
-                    s = dGQG[r_, c]
-                    for l in range(n):
-                        s += (dPhi[r_, l] * T[c, l] + T[r_, l] * dPhi[c, l]
-                              + IKH[r_, l] * Phi[c, l])
-                    dP[r_, c] = s
-                    dP[c, r_] = s
+                    if has_dGQG:
+                        for i in range(pc):
+                            y = S[r_, c, i] + S[c, r_, i] + dGQG[r_, c, i]
+                            dP[r_, c, i] = y if abs(y) >= tiny else 0.0
+                            dP[c, r_, i] = y if abs(y) >= tiny else 0.0
+                    else:
+                        for i in range(pc):
+                            y = S[r_, c, i] + S[c, r_, i]
+                            dP[r_, c, i] = y if abs(y) >= tiny else 0.0
+                            dP[c, r_, i] = y if abs(y) >= tiny else 0.0
+        # -- nominal time update
+        for r_ in range(n):
+            s = 0.0
+            for l in range(n):
+                s += Phi[r_, l] * xh[l]
+            for c in range(nu_):
+                s += Gu[r_, c] * u[k, c]
+            x[r_] = s
+        np.dot(T, PhiT, P)                      # ΦP_uΦᵀ (T = ΦP_u)
+        for r_ in range(n):
+            for c in range(r_, n):
+                s = P[r_, c] + GQG[r_, c]
+                P[r_, c] = s
+                P[c, r_] = s
     return True
 
 
@@ -681,6 +938,187 @@ def pattern_weights(Rbar, masks):
     return Rt, W, logdet
 
 
+# -- all p sensitivities at once (docs/methods.md §3): the parameter index last ------------
+
+
+def _stack(d):
+    """(p, rows, cols) derivatives → (rows, cols, p), C order: a nominal matrix times all p
+    sensitivities is then one matrix product."""
+    return np.ascontiguousarray(np.moveaxis(np.asarray(d, dtype=float), 0, -1))
+
+
+def _groups(pat):
+    """[(pattern, sample indices or None for all)] of a chunk's patterns."""
+    if np.all(pat == pat[0]):
+        return [(int(pat[0]), None)]
+    return [(int(q), np.flatnonzero(pat == q)) for q in np.unique(pat)]
+
+
+class _Buffers:
+    """Work arrays reused across chunks (one per name and shape)."""
+
+    def __init__(self):
+        self._held = {}
+
+    def __call__(self, name, shape):
+        a = self._held.get(name)
+        if a is None or a.shape != shape:
+            a = self._held[name] = np.empty(shape)
+        return a
+
+
+def steady_sensitivity_chunks(system, K, dK, masks, pat, mask, jac, u, xbar, xhat, nu, dX0,
+                              chunk):
+    """The steady sensitivity filter of all p parameters (:func:`stacked_recursion`) over
+    the record in chunks of ``chunk`` samples: yields (k0, k1, ∂ν) with ∂ν (m, B, p) the
+    innovation sensitivities ∂ν_k = f_k − H_s∂X̄_k (channel positions, 0 where missing;
+    valid until the next chunk). f_k and the forcing F_k are matrix products over the
+    chunk: [x̄_k u_k] times the stacked [∂H ∂D], and [ν_k x̂_k x̄_k u_k] times the stacked
+    [Φ∂K_s; ∂Φ; −ΦK_s∂H; ∂Γu − ΦK_s∂D] (F_k with f_k substituted), one product per state
+    row. ``jac`` maps Phi, Gamma_u, H, D to (p, ·, ·) derivatives, ``dK`` (p, patterns, n,
+    m) the gain derivatives of :func:`pattern_gains`, ``dX0`` (n, p) the initial ∂X̄ (e_l
+    for an initial-state parameter)."""
+    Phi, H = np.ascontiguousarray(system.Phi), system.H
+    n, m, nu_ = Phi.shape[0], H.shape[0], u.shape[1]
+    N, p, npat = xbar.shape[0], dX0.shape[1], masks.shape[0]
+    st = {k: _stack(jac[k]) for k in ("Phi", "Gamma_u", "H", "D")}
+    JH = np.ascontiguousarray(np.concatenate([st["H"], st["D"]], axis=1))  # (m, n+nu, p)
+    dKs = _stack(dK.reshape(p, -1)).reshape(npat, n, m * p)
+    Af = np.empty((npat + 1, n, n))        # index npat: nothing measured (K = 0)
+    Jf = np.zeros((npat + 1, n, m + 2 * n + nu_, p))   # rows of [ν x̂ x̄ u] per state row
+    Jf[:, :, m:m + n] = st["Phi"]
+    Jf[:, :, m + 2 * n:] = st["Gamma_u"]
+    for q in range(npat):
+        PK = Phi @ K[q]
+        Af[q] = Phi - PK @ H
+        Jf[q, :, :m] = (Phi @ dKs[q]).reshape(n, m, p)
+        Jf[q, :, m + n:] -= (PK @ JH.reshape(m, -1)).reshape(n, n + nu_, p)
+    Af[npat] = Phi
+    for X in (Af, Jf, JH):
+        _flush(X)
+    pidx = np.where(pat < 0, npat, pat)
+    dX = np.array(dX0, dtype=float, order="C")
+    buf = _Buffers()
+    for k0 in range(0, N, chunk):
+        k1 = min(N, k0 + chunk)
+        B = k1 - k0
+        R = np.concatenate([nu[k0:k1], xhat[k0:k1], xbar[k0:k1], u[k0:k1]], axis=1)
+        XU = R[:, m + n:]
+        f = buf("f", (m, B, p))
+        for a in range(m):
+            np.matmul(XU, JH[a], out=f[a])
+        force = buf("force", (n, B, p))
+        for q, cols in _groups(pidx[k0:k1]):
+            if cols is None:
+                for r in range(n):
+                    np.matmul(R, Jf[q, r], out=force[r])
+            else:
+                sub = R[cols]
+                for r in range(n):
+                    force[r, cols] = sub @ Jf[q, r]
+        dXs = buf("dXs", (n, B, p))
+        stacked_recursion(Af, pidx[k0:k1], force, dX, dXs)
+        de = buf("de", (m, B, p))
+        np.matmul(H, dXs.reshape(n, B * p), out=de.reshape(m, B * p))
+        np.add(f, de, out=de)
+        if not mask[k0:k1].all():
+            de *= mask[k0:k1].T[:, :, None]
+        np.negative(de, out=de)                # ∂ν = −∂H x̄ − ∂D u − H∂X̄ (measured)
+        yield k0, k1, de
+
+
+def weigh_sensitivities(chunks, r, W, pat, want_info):
+    """g_i = Σ_k r_kᵀ∂_iν_k (eq. 12) and, with ``want_info``, M = Σ_k ε_kᵀε_k with
+    ε_k = W_s∂ν_k (W_sᵀW_s = R̄_ss⁻¹: eq. 14's first term) from the chunks of ∂ν (m, B, p);
+    r (N, m) the weighted innovations R̄⁻¹ν, W (patterns, m, m) of :func:`pattern_weights`.
+    Returns (g (p,), M (p, p) or None)."""
+    g, M = 0.0, None
+    for k0, k1, de in chunks:
+        m, B, p = de.shape
+        g = g + np.ascontiguousarray(r[k0:k1].T).reshape(-1) @ de.reshape(m * B, p)
+        if want_info:
+            eps = np.zeros((m, B, p))
+            for q, cols in _groups(pat[k0:k1]):
+                if q < 0:
+                    continue
+                if cols is None:
+                    np.matmul(W[q], de.reshape(m, B * p), out=eps.reshape(m, B * p))
+                else:
+                    eps[:, cols] = (W[q] @ de[:, cols].reshape(m, -1)).reshape(m, -1, p)
+            E = eps.reshape(m * B, p)
+            M = E.T @ E if M is None else M + E.T @ E
+    return g, M
+
+
+def covariance_parameters(jac):
+    """Parameters that move a covariance of the filter (∂Φ, ∂Γw or ∂H ≠ 0)."""
+    return np.array([bool(np.any(jac["Phi"][i]) or np.any(jac["Gamma_w"][i])
+                          or np.any(jac["H"][i])) for i in range(jac["Phi"].shape[0])])
+
+
+def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, chunk,
+                          weights=None):
+    """Gradient terms and information of the time-varying filter's exact sensitivities
+    (:func:`tv_sensitivities`, all p parameters in one pass), in chunks of ``chunk``.
+
+    ``weights`` None: the exact likelihood — g = Σ_k [e_kᵀΣ_k⁻¹∂e_k − ½e_kᵀΣ_k⁻¹∂Σ_kΣ_k⁻¹e_k
+    + ½tr(Σ_k⁻¹∂Σ_k)] and M = Σ ε_iᵀε_j + ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) (eq. 14 with Σ_k);
+    ``weights`` = (r, W): the weighting of an estimated R̄ as :func:`weigh_sensitivities`.
+    Returns (g (p,), M (p, p) or None); raises FilterError if some Σ_k is not PD."""
+    s = system
+    n, m, p = s.Phi.shape[0], s.H.shape[0], dX0.shape[1]
+    N = z.shape[0]
+    cov = covariance_parameters(jac)
+    order = np.concatenate([np.flatnonzero(cov), np.flatnonzero(~cov)])
+    pc = int(cov.sum())
+    jp = {k: np.asarray(jac[k], dtype=float)[order] for k in ("Phi", "Gamma_u", "Gamma_w",
+                                                            "H", "D")}
+    dGQG = np.einsum("iab,bc,dc->iad", jp["Gamma_w"][:pc], s.Q, s.Gamma_w)
+    dGQG = dGQG + dGQG.transpose(0, 2, 1)
+    dPhi, dH, dGQG = _stack(jp["Phi"][:pc]), _stack(jp["H"][:pc]), _stack(dGQG)
+    dGu, dD = _stack(jp["Gamma_u"]), _stack(jp["D"])
+    hpairs = np.argwhere(np.any(dH != 0.0, axis=2)).astype(np.int64)
+    dpairs = np.argwhere(np.any(dD != 0.0, axis=2)).astype(np.int64)
+    x = np.array(x0, dtype=float)
+    P = np.array(P0, dtype=float)
+    dX = np.ascontiguousarray(np.asarray(dX0, dtype=float)[:, order])
+    dP = np.zeros((n, n, pc))
+    exact = weights is None
+    store = exact and want_info
+    w2 = m * (m + 1) // 2
+    mats = [np.array(getattr(s, k), dtype=float, order="C")
+            for k in ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")]
+    for d_ in mats + [dPhi, dH, dGQG, dGu, dD]:
+        _flush(d_)
+    buf = _Buffers()
+    g = np.zeros(p)
+    M = np.zeros((p, p)) if want_info else None
+
+    def chunks():
+        for k0 in range(0, N, chunk):
+            k1 = min(N, k0 + chunk)
+            B = k1 - k0
+            de = buf("de", (m, B, p))
+            eps = buf("eps", (m, B, p)) if store else np.zeros((0, 0, 0))
+            A = buf("A", (B * w2, pc)) if store else np.zeros((0, 0))
+            if not tv_sensitivities(*mats, dPhi, dGu, dH, dD, dGQG, hpairs, dpairs, mask,
+                                    u, z, k0, k1, x, P, dX, dP, exact, store, de, eps, A, g):
+                raise FilterError("innovation covariance not positive definite")
+            if store:
+                E = eps.reshape(m * B, p)
+                M[...] += E.T @ E
+                M[:pc, :pc] += A.T @ A
+            yield k0, k1, de
+
+    if exact:
+        for _ in chunks():
+            pass
+    else:
+        g, M = weigh_sensitivities(chunks(), weights[0], weights[1], pat, want_info)
+    inv = np.argsort(order)
+    return g[inv], (M[np.ix_(inv, inv)] if M is not None else None)
+
+
 # -- thin wrappers (whole record) ---------------------------------------------------------
 
 
@@ -694,14 +1132,15 @@ def run_steady_filter(system, K, masks, pat, u, z, x0):
 
 
 def run_steady_sensitivity(system, K, masks, pat, dsys, dK, u, xbar, xhat, nu, dx0=None):
-    """:func:`steady_sensitivity` over the record for one parameter: returns ∂ν (N, m).
+    """The steady sensitivity filter over the record for one parameter: returns ∂ν (N, m).
     ``dsys`` maps Phi, Gamma_u, H, D to ∂X/∂θ_i; ``dK`` (patterns, n, m)."""
-    N, n, m = nu.shape[0], system.Phi.shape[0], nu.shape[1]
-    dx = np.zeros(n) if dx0 is None else np.array(dx0, dtype=float)
-    de = np.empty((N, m))
-    steady_sensitivity(system.Phi, system.H, K, masks, pat, dsys["Phi"], dsys["Gamma_u"],
-                       dsys["H"], dsys["D"], dK, u, xbar, xhat, nu, 0, N, dx, de)
-    return de
+    N, n = nu.shape[0], system.Phi.shape[0]
+    dX0 = (np.zeros(n) if dx0 is None else np.asarray(dx0, dtype=float))[:, None]
+    mask = np.zeros(nu.shape, dtype=bool)
+    mask[pat >= 0] = masks[pat[pat >= 0]]
+    jac = {k: np.asarray(dsys[k], dtype=float)[None] for k in ("Phi", "Gamma_u", "H", "D")}
+    return np.concatenate([de[:, :, 0].T for _, _, de in steady_sensitivity_chunks(
+        system, K, np.asarray(dK)[None], masks, pat, mask, jac, u, xbar, xhat, nu, dX0, N)])
 
 
 def run_tv_filter(system, mask, u, z, x0, P0):

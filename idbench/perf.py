@@ -52,7 +52,8 @@ PERF_COLUMNS = ["implementation", "n", "m", "nu", "p", "N", "seconds", "peak_mb"
                 "baseline_mb", "model", "compile_s", "temp_mb"]
 SCALING_COLUMNS = ["study", "method", "n", "p", "N", "seconds", "q25_s", "q75_s", "repeats"]
 IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
-                   "filter-error-ml-adjoint", "filter-error-ml-adjoint-exact",
+                   "filter-error-ml-exact", "filter-error-ml-adjoint",
+                   "filter-error-ml-adjoint-exact",
                    "smoothing-ml-steady", "smoothing-ml", "augmented-smoother",
                    "statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
 JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
@@ -200,6 +201,11 @@ def flops(impl, d, N, exact_steps=None):
     filter-error-ml (steady, analytic, p + 1 passes):
         N(2mn + 2m·nu + 2nm + 2n² + 2n·nu + 2m²) + pN(8nm + 2m·nu + 4n² + 2n·nu + 2m)
       + 30n³(p + 2)                                                (DARE, p Lyapunov solves)
+    filter-error-ml-exact (time varying, analytic: all p sensitivities in one recursion,
+      filtering.tv_sensitivities; the nominal filter twice, the cost's pass and beside them):
+        2·KF + pN(6n³ + 12n² + 4nm + 2nu(n + m) + 2m)               (∂P: A_f∂PA_fᵀ + C + Cᵀ)
+      with KF = statsmodels-loglike's count; the products with ∂H are left out (the kernel
+      skips its structural zeros), so this is a lower bound of what it computes
     augmented-smoother (one linearize-and-smooth pass, a = n + p states, n inputs):
         N(B_exact(a, m, n, q) + 2a² + 2an + 4aq + 2ma + 2m² + 2a² + 2am + 2am² + 2a²m
           + 2pn(n + nu + q) + 2pm(n + nu))
@@ -223,13 +229,16 @@ def flops(impl, d, N, exact_steps=None):
         return float(N * (2 * m * n + 2 * m * nu + 2 * n * m + 2 * n * n + 2 * n * nu + 2 * m * m)
                      + p * N * (8 * n * m + 2 * m * nu + 4 * n * n + 2 * n * nu + 2 * m)
                      + 30 * n ** 3 * (p + 2))
+    kf = N * (4 * n ** 3 + 6 * n * n * m + 4 * n * m * m + m ** 3 / 3 + 2 * n * n + 4 * n * m
+              + 2 * n * nu + 2 * m * nu)
+    if impl == "filter-error-ml-exact":
+        return float(2 * kf + p * N * (6 * n ** 3 + 12 * n * n + 4 * n * m
+                                       + 2 * nu * (n + m) + 2 * m))
     if impl == "augmented-smoother":
         a = n + p
         return float(N * (_smoother_exact_backward(a, m, n, q) + 4 * a * a + 2 * a * n
                           + 4 * a * q + 4 * m * a + 2 * m * m + 2 * a * m * m + 2 * a * a * m
                           + 2 * p * n * (n + nu + q) + 2 * p * m * (n + nu)))
-    kf = N * (4 * n ** 3 + 6 * n * n * m + 4 * n * m * m + m ** 3 / 3 + 2 * n * n + 4 * n * m
-              + 2 * n * nu + 2 * m * nu)
     if impl == "statsmodels-loglike":
         return float(kf)
     if impl == "statsmodels-score":
@@ -300,6 +309,9 @@ def _calls(model, man):
              "filter-error-ml": method_call(ml, {"steady_state": "true",
                                                  "sensitivity": "analytic",
                                                  "gradient": "sensitivity"}),
+             "filter-error-ml-exact": method_call(ml, {"steady_state": "false",
+                                                       "sensitivity": "analytic",
+                                                       "gradient": "sensitivity"}),
              "filter-error-ml-adjoint": method_call(ml, {"steady_state": "true",
                                                          "gradient": "adjoint"}),
              "filter-error-ml-adjoint-exact": method_call(ml, {"steady_state": "false",
@@ -665,6 +677,17 @@ def summary(rows, peak, peak_n=PEAK_N):
     if ml and adj:
         lines.append(f"| sensitivity ML / adjoint ML (the paper's baseline vs ML at its best) | "
                      f"{ml[6] / adj[6]:.0f}× | — | — |")
+    for impl, base, what in (("filter-error-ml", si, "steady"),     # the paper's baseline
+                             ("filter-error-ml-exact", ex, "exact")):
+        r = get(impl)
+        if r and base and math.isfinite(r[9]) and math.isfinite(base[9]):
+            x = r[9] / base[9]
+            lines.append(f"| sensitivity ML fraction of peak, {what}, / the {what} smoothing "
+                         f"pass's | {100 * r[9]:.1f} % / {100 * base[9]:.1f} % = {x:.2f} | "
+                         f"≥ 0.5 | {fmt(x >= 0.5)} |")
+            if x < 0.5:
+                notes.append(f"- sensitivity ML, {what}: {x:.2f} of the smoothing pass's "
+                             "fraction of peak, under ½.")
     jax_lines = _jax_goals(rows, Ns, N, lines, notes, fmt)
     lines += jax_lines
     lines += ["", "## Why the numbers are what they are", "",

@@ -464,3 +464,73 @@ def test_adjoint_gradient_reaches_the_sensitivity_optimum(scenario, variant, ext
     np.testing.assert_allclose(a.crb, s.crb, rtol=1e-3)
     assert a.passes["adjoint"] == a.passes["filter"] and "sensitivity" not in a.passes
     assert a.options["gradient"] == "adjoint" and s.options["gradient"] == "sensitivity"
+
+
+# -- the information matrix (eq. 14) against an independent filter -----------------------------
+
+def plain_filter(s, u, z, x0, P0, steady):
+    """Innovations e_k and covariances Σ_k of the present channels (lists), written here:
+    the time-varying filter in standard form, or the steady one (P from scipy's DARE)."""
+    from scipy.linalg import solve_discrete_are
+    GQG = s.Gamma_w @ s.Q @ s.Gamma_w.T
+    x, P = np.array(x0, float), np.array(P0, float)
+    if steady:
+        P = solve_discrete_are(s.Phi.T, s.H.T, GQG, s.R)
+    es, Ss = [], []
+    for k in range(z.shape[0]):
+        sel = np.isfinite(z[k])
+        Hs = s.H[sel]
+        e = z[k, sel] - Hs @ x - s.D[sel] @ u[k]
+        S = Hs @ P @ Hs.T + s.R[np.ix_(sel, sel)]
+        K = np.linalg.solve(S, Hs @ P).T
+        es.append(e)
+        Ss.append(S)
+        xh, Pu = x + K @ e, P - K @ Hs @ P
+        x = s.Phi @ xh + s.Gamma_u @ u[k]
+        if not steady:
+            P = s.Phi @ Pu @ s.Phi.T + GQG
+    return es, Ss
+
+
+def information_by_differences(model, data, theta, steady, step=1e-6):
+    """Σ_k ∂_ieᵀΣ⁻¹∂_je + ½ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ), summed over maneuvers with α_j, the
+    derivatives by central differences of plain_filter."""
+    p = theta.size
+    M = np.zeros((p, p))
+    for man, alpha in zip(data.maneuvers, data.weights):
+        z = np.where(man.mask, man.z, np.nan)
+        P0 = np.zeros((model.n, model.n)) if model.P0 is None else model.P0
+
+        def run(th, u=man.u, z=z, P0=P0):
+            return plain_filter(model.system(th), u, z, model.x0, P0, steady)
+        es, Ss = run(theta)
+        de, dS = [], []
+        for i in range(p):
+            h = step * max(1.0, abs(theta[i]))
+            plus, minus = run(theta + h * np.eye(p)[i]), run(theta - h * np.eye(p)[i])
+            de.append([(a - b) / (2 * h) for a, b in zip(plus[0], minus[0])])
+            dS.append([(a - b) / (2 * h) for a, b in zip(plus[1], minus[1])])
+        for k, S in enumerate(Ss):
+            if S.size == 0:
+                continue
+            X = [np.linalg.solve(S, dS[i][k]) for i in range(p)]
+            for i in range(p):
+                for j in range(p):
+                    M[i, j] += alpha * (de[i][k] @ np.linalg.solve(S, de[j][k])
+                                        + 0.5 * np.trace(X[i] @ X[j]))
+    return M
+
+
+@pytest.mark.parametrize("steady", [True, False])
+def test_information_matches_differences_of_an_independent_filter(steady):
+    """The stacked sensitivities' M (all parameters in one recursion) is eq. 14 plus the
+    ½ tr(Σ⁻¹∂ΣΣ⁻¹∂Σ) of known noise; the time-varying case with single missing channels."""
+    model = model_from_dict(rich_doc())
+    data = rich_dataset(model, partial=not steady)
+    problem = Problem(model, data)
+    theta = model.theta0 + 0.03 * np.random.default_rng(2).normal(size=model.p)
+    st = MODULE.settings(options(steady_state=steady, sensitivity="analytic"))
+    setup = MODULE.Setup(problem, st)
+    _, M = MODULE.sensitivities(problem, setup, MODULE.filter_pass(problem, setup, theta))
+    ref = information_by_differences(model, data, theta, steady)
+    np.testing.assert_allclose(M, ref, rtol=0, atol=1e-6 * np.max(np.abs(ref)))
