@@ -75,6 +75,17 @@ class Rows(NamedTuple):
     S0: np.ndarray
 
 
+class Pivots(NamedTuple):
+    """What the log-determinant and its adjoint (docs/methods.md §7) need from each exact
+    step of :func:`backward_filter`, by slot: ``M`` (room, n, n) ← M_k = S_{k|k} − S_{k|k}ΓwK_B,
+    ``Ci`` (room, q, q) ← C_k⁻¹, ``ld`` (room,) ← ln|C_k|, and ``first`` (1,) ← the slot of
+    the step whose gains froze (−1: none)."""
+    M: np.ndarray
+    Ci: np.ndarray
+    ld: np.ndarray
+    first: np.ndarray
+
+
 class FrozenMaps(NamedTuple):
     """The frozen recursion's constants filled by :func:`backward_filter`: S∞, Fᵀ, F S∞ Γu."""
     Sinf: np.ndarray
@@ -703,13 +714,18 @@ def _chol_solve_rows(L, q, B):
 
 
 @njit(cache=True)
-def _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KBs, wBs, Kw, SG, C, M, T, v, yp, gy):
+def _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KBs, wBs, Kw, SG, C, M, T, v, yp, gy, Ci=None,
+                    KI=None):
     """One exact step k → k−1 of docs/methods.md §2, in place:
 
         C = Q⁻¹ + ΓwᵀSΓw (Cholesky);  K_B = C⁻¹ΓwᵀS → KBs;  w_B = C⁻¹Γwᵀy → wBs;
         y ← Φᵀ(I − ΓwK_B)ᵀ(y − SΓu u_{k−1});  S ← Φᵀ(S − SΓwK_B)Φ (symmetrized).
 
-    ``Kw`` (q, n) receives C⁻¹Γwᵀ when it has rows (the frozen w_B map). Loops run with
+    ``Kw`` (q, n) receives C⁻¹Γwᵀ when it has rows (the frozen w_B map); ``Ci`` (q, q),
+    when given, receives C⁻¹ (symmetrized), K_B and C⁻¹ from one solve with [ΓwᵀS | I] in
+    ``KI`` (q, n + q) (the same K_B: the columns are solved independently); None (the
+    default) compiles without that branch. On return C holds its Cholesky factor. Loops run
+    with
     contiguous innermost axes (vectorizable); the matrix products are BLAS calls.
     Returns False if C is not positive definite.
     """
@@ -728,11 +744,25 @@ def _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KBs, wBs, Kw, SG, C, M, T, v,
     if q > 0:
         if not cholesky_inplace(C, q):
             return False
+        if Ci is not None:
+            for a in range(q):
+                for j in range(n):
+                    KI[a, j] = SG[j, a]
+                for b in range(q):
+                    KI[a, n + b] = 1.0 if a == b else 0.0
+            _chol_solve_rows(C, q, KI)
+            for a in range(q):
+                for j in range(n):
+                    KBs[a, j] = KI[a, j]
+                for b in range(q):
+                    Ci[a, b] = 0.5 * (KI[a, n + b] + KI[b, n + a])
+        else:
+            for a in range(q):
+                for j in range(n):
+                    KBs[a, j] = SG[j, a]
+            _chol_solve_rows(C, q, KBs)
         for a in range(q):
-            for j in range(n):
-                KBs[a, j] = SG[j, a]
             wBs[a] = gy[a]
-        _chol_solve_rows(C, q, KBs)
         cholesky_solve_inplace(C, q, wBs)
         if Kw.shape[0] > 0:
             for a in range(q):
@@ -801,7 +831,7 @@ def _add_increment(L, D, p, z, u, k, e, y):
 
 
 @njit(cache=True)
-def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk):
+def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk, piv=None):
     """Backward information filter of docs/methods.md §2, time-invariant matrices, k = N−1 … 0.
 
     Exact steps as :func:`_exact_downdate`, gains in KB[slot[k]], w_B(k) in wB[slot[k]];
@@ -821,7 +851,9 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk)
     Returns (exact steps, checkpoints, 1 if any sample froze); first −1 when KB or Sck ran
     out of room, −2 when C is not positive definite. ``dyn`` :class:`Dynamics` (Φ (n, n)),
     ``info`` :class:`Information`, ``rec`` :class:`Record`; filled: ``gains``
-    :class:`Gains` (wB by slot), ``rows`` :class:`Rows`, ``maps`` :class:`FrozenMaps`.
+    :class:`Gains` (wB by slot), ``rows`` :class:`Rows`, ``maps`` :class:`FrozenMaps` and,
+    when given (the exact likelihood; None compiles without it), ``piv`` :class:`Pivots`
+    (M_k is the step's own work matrix, C_k⁻¹ comes from the solve for K_B).
     """
     Phi, Gu, Gw, Qinv = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w, dyn.Qinv
     W, L, D, pat, full = info.W, info.L, info.D, info.pat, info.full
@@ -844,6 +876,7 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk)
     gy = np.zeros(q)
     e = np.zeros(m)
     nokw = np.zeros((0, n))
+    KI = np.zeros((q, n + q))
     LT = np.zeros((m, n))
     GT = np.zeros((nu, n))
     dbuf = np.empty((chunk, n))
@@ -943,9 +976,27 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk)
         first = converged and not have_maps
         if first:
             Sinf[:, :] = S
-        if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
-                               Kwc if first else nokw, SG, C, M, T, v, yp, gy):
-            return -2, nck, any_frozen
+        if piv is None:
+            if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
+                                   Kwc if first else nokw, SG, C, M, T, v, yp, gy):
+                return -2, nck, any_frozen
+        else:
+            if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
+                                   Kwc if first else nokw, SG, C, piv.M[sl], T, v, yp, gy,
+                                   piv.Ci[sl], KI):
+                return -2, nck, any_frozen
+            prod = 1.0                  # ln|C| = 2 ln Π L_aa (C holds its Cholesky factor)
+            for a in range(q):
+                prod *= C[a, a]
+            if 1e-300 < prod < 1e300:
+                piv.ld[sl] = 2.0 * np.log(prod)
+            else:                       # the product would under- or overflow
+                ld = 0.0
+                for a in range(q):
+                    ld += 2.0 * np.log(C[a, a])
+                piv.ld[sl] = ld
+            if first:
+                piv.first[0] = sl
         if first:
             KBc[:, :] = KB[sl]
             _frozen_maps(Phi, Gu, Gw, KBc, Sinf, T, FSGu)

@@ -26,9 +26,11 @@ Initial state:
 
 L does not depend on the data z (only on which samples and channels are present), so
 ∇NLL = ∇J* (the smoother's envelope-theorem gradient matrices) + ∇L, and ∇L comes from
-reverse mode (the adjoint) of the backward Riccati recursion: one backward sweep that
-stores M_k = S_{k|k}(I − ΓwK_B), K_B and C_k⁻¹ of every exact step, then one sweep forward
-in k over n×n adjoints,
+reverse mode (the adjoint) of the backward Riccati recursion. That recursion is the
+smoother's own: its backward pass (:func:`idbench.kernels.backward_filter`, asked for its
+pivots) also keeps M_k = S_{k|k}(I − ΓwK_B) (its work matrix), C_k⁻¹ (from the same solve
+as K_B) and ln|C_k| of every exact step, beside the K_B it keeps anyway; one compiled sweep
+forward in k over n×n adjoints follows (:func:`_reverse`),
 
     Ŝ_0 = ½(S_{0|0} + P_0⁻¹)⁻¹,   M̂_k = ΦŜ_{k−1}Φᵀ,
     Ŝ_k = (I − ΓwK_B)M̂_k(I − ΓwK_B)ᵀ + ½ΓwC_k⁻¹Γwᵀ,
@@ -36,7 +38,9 @@ in k over n×n adjoints,
     ∂L/∂Q⁻¹ = Σ (½C_k⁻¹ + K_BM̂_kK_Bᵀ),   ∂L/∂W_p = Σ_{k: pattern p} Ŝ_k,
 
 and W_p = HᵀR̃_pH (R̃_p = R_s⁻¹ embedded) gives ∂L/∂H = Σ_p 2R̃_pH(∂L/∂W_p),
-∂L/∂R = Σ_p (−R̃_pH(∂L/∂W_p)HᵀR̃_p + ½ c_p R̃_p), c_p the samples of pattern p.
+∂L/∂R = Σ_p (−R̃_pH(∂L/∂W_p)HᵀR̃_p + ½ c_p R̃_p), c_p the samples of pattern p. Only the
+Ŝ recursion is sequential; the M_k-products of ∂L/∂Φ and ∂L/∂Γw are summed ADJ_CHUNK steps
+at a time as one BLAS product each.
 
 ``steady``: once S_{k|k} has converged (relative change below
 :data:`idbench.smoother.FREEZE_TOL` between two fully measured samples) the steps freeze:
@@ -49,8 +53,9 @@ from two discrete Lyapunov equations (X∞ = FX∞Fᵀ + E, Y = FYFᵀ + (Ŝ_sta
 so the cost after the transient does not grow with N. A sample that is not fully
 measured sends the recursion back to exact steps (as the smoother does).
 Frozen runs shorter than :data:`LYAPUNOV_MIN` steps, and every run when F is not stable,
-are looped instead. Memory: N(n² + qn + q²) floats for the exact steps (all of them
-without ``steady``; the transient and the steps around gaps with it).
+are looped instead. Memory: N(n² + q² + 1) floats for the exact steps beyond the
+smoother's own (all of them without ``steady``; the transient and the steps around gaps
+with it), lent by the smoother's workspace.
 
 Symmetric matrices (Q, R, P_0⁻¹): the gradient G_X returned is the symmetric matrix with
 dL = ⟨G_X, dX⟩_F for every *symmetric* perturbation dX. Perturbing one off-diagonal pair
@@ -64,232 +69,161 @@ import numpy as np
 from numba import njit
 from scipy.linalg import cho_factor, cho_solve, solve_discrete_lyapunov
 
-from .kernels import _chol_solve_rows, cholesky_inplace, riccati_converged
-from .smoother import FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices, smooth
+from .smoother import gradient_matrices, pattern_matrices, smooth
 
 LN2PI = float(np.log(2.0 * np.pi))
 LYAPUNOV_MIN = 64   # frozen runs at least this long are summed by Lyapunov equations
                     # (shorter ones by the loop: a few n³ each, cheaper than two solves)
 STABLE_RHO = 1.0 - 1e-9   # spectral radius of F below which the closed form is used
 FLUSH = 1e-200            # relative size below which adjoint entries are set to zero
-
-
-@njit(cache=True)
-def _symmetrize(A):
-    """A ← ½(A + Aᵀ) in place."""
-    n = A.shape[0]
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (A[i, j] + A[j, i])
-            A[i, j] = s
-            A[j, i] = s
-
-
-# -- backward sweep: the Riccati recursion, its pivots, what the adjoint needs ----------
-
-
-@njit(cache=True)
-def _backward_logdet(Phi, Gw, Qinv, W, pat, full, freeze_tol, Mst, Kst, Cst, slot,
-                     S00, Sinf, Minf, Kinf, Cinf):
-    """Backward information filter on S only, k = N−1 … 0 (module doc).
-
-    Exact step k (k ≥ 1, slot[k] = sl ≥ 0): C = Q⁻¹ + ΓwᵀSΓw (Cholesky), ln|C|,
-    K_B = C⁻¹ΓwᵀS → Kst[sl], C⁻¹ → Cst[sl], M = S − SΓwK_B → Mst[sl], S ← ΦᵀMΦ.
-    With ``freeze_tol`` > 0, once S_{k|k} changes by less than freeze_tol·max|S| between two
-    fully measured samples (pattern ``full``) the step freezes: S∞ = S_{k|k} and that step's
-    M, K_B, C⁻¹, ln|C| → Sinf, Minf, Kinf, Cinf (first convergence; reused after a later
-    re-convergence); following fully measured samples are frozen steps (slot[k] = −1) until
-    a sample that is not sends the recursion back to S_{k|k+1} = S∞_pred and exact steps.
-    S00 ← S_{0|0}.
-
-    Returns (status, exact steps, frozen steps, Σ ln|C_k|, ln|C∞|); status −1: Mst ran out
-    of room, −2: C not positive definite.
-    """
-    N, n, q = pat.shape[0], Phi.shape[0], Gw.shape[1]
-    S = np.zeros((n, n))
-    SG = np.zeros((n, q))
-    C = np.zeros((q, q))
-    T = np.zeros((n, n))
-    Sprev = np.zeros((n, n))
-    Spred = np.zeros((n, n))
-    can_freeze = freeze_tol > 0.0
-    have_maps = False
-    frozen = False
-    have_prev = False
-    ldsum = 0.0
-    ldinf = 0.0
-    used = 0
-    nfrozen = 0
-    for k in range(N - 1, -1, -1):
-        p = pat[k]
-        if frozen:
-            if p == full:
-                if k == 0:
-                    S00[:, :] = Sinf
-                    break
-                slot[k] = -1
-                ldsum += ldinf
-                nfrozen += 1
-                continue
-            frozen = False
-            have_prev = False
-            S[:, :] = Spred
-        if p >= 0:
-            for i in range(n):
-                for j in range(n):
-                    S[i, j] += W[p, i, j]
-        if k == 0:
-            S00[:, :] = S
-            break
-        converged, have_prev = riccati_converged(S, Sprev, freeze_tol,
-                                                 can_freeze and p == full, have_prev)
-        if used >= Mst.shape[0]:
-            return -1, used, nfrozen, ldsum, ldinf
-        sl = used
-        used += 1
-        slot[k] = sl
-        K, Ci, M = Kst[sl], Cst[sl], Mst[sl]
-        ld = 0.0
-        if q > 0:
-            np.dot(S, Gw, SG)                   # SΓw
-            np.dot(Gw.T, SG, C)                 # C = Q⁻¹ + ΓwᵀSΓw
-            for a in range(q):
-                for b in range(q):
-                    C[a, b] += Qinv[a, b]
-            if not cholesky_inplace(C, q):
-                return -2, used, nfrozen, ldsum, ldinf
-            for a in range(q):
-                ld += 2.0 * np.log(C[a, a])
-                for j in range(n):
-                    K[a, j] = SG[j, a]
-                for b in range(q):
-                    Ci[a, b] = 1.0 if a == b else 0.0
-            _chol_solve_rows(C, q, K)           # K_B = C⁻¹ΓwᵀS
-            _chol_solve_rows(C, q, Ci)          # C⁻¹
-            _symmetrize(Ci)
-            np.dot(SG, K, M)                    # M = S − SΓwK_B
-            for i in range(n):
-                for j in range(n):
-                    M[i, j] = S[i, j] - M[i, j]
-        else:
-            M[:, :] = S
-        ldsum += ld
-        _symmetrize(M)
-        np.dot(M, Phi, T)                       # S_{k−1|k} = ΦᵀMΦ
-        np.dot(Phi.T, T, S)
-        _symmetrize(S)
-        if converged and not have_maps:
-            Sinf[:, :] = Sprev
-            Minf[:, :] = M
-            Kinf[:, :] = K
-            Cinf[:, :] = Ci
-            ldinf = ld
-            Spred[:, :] = S
-            have_maps = True
-        if converged:
-            frozen = True
-    return 0, used, nfrozen, ldsum, ldinf
+FLUSH_EVERY = 8           # adjoint steps between two such flushes
+ADJ_CHUNK = 64            # exact steps per BLAS product of the adjoint's M_k-terms
 
 
 # -- reverse sweep: the adjoint, forward in k -------------------------------------------
 
 
 @njit(cache=True)
-def _adjoint_step(Phi, Gw, M, K, Ci, Shat, T, Mh, KM, E, GKM, GE, Phat, Ghat, Qhat):
-    """Ŝ ← Ŝ_k from Ŝ = Ŝ_{k−1} through step k (module doc), accumulating ∂L/∂Φ, ∂L/∂Γw,
-    ∂L/∂Q⁻¹ into Phat, Ghat, Qhat."""
+def _adjoint_step(Phi, PhiT, Gw, GwT, K, Ci, Shat, T, KMt, w, Qhat, Ksum, What, p, flush):
+    """One adjoint step k (module doc), from Ŝ = Ŝ_{k−1} to Ŝ_k in place:
+
+        T = ΦŜ,  M̂ = TΦᵀ,  E = K_BM̂K_Bᵀ + ½C⁻¹,  D = ½EΓwᵀ − K_BM̂,
+        Ŝ_k = M̂ + ΓwD + (ΓwD)ᵀ   (= (I − ΓwK_B)M̂(I − ΓwK_B)ᵀ + ½ΓwC⁻¹Γwᵀ, symmetrized),
+
+    Qhat += E, Ksum += K_B, What[p] += Ŝ_k (p ≥ 0). T and KMt = M̂K_Bᵀ stay for the caller,
+    which adds 2M_kT to ∂L/∂Φ and −2M_kKMt to ∂L/∂Γw. ``w`` = (M̂, K_BM̂, E, EΓwᵀ, D, ΓwD)
+    work arrays; ``PhiT``, ``GwT`` contiguous Φᵀ, Γwᵀ (BLAS is ~2× slower on transposed
+    operands at this size). With ``flush``, entries of Ŝ_k below FLUSH·max|Ŝ_k| are set to
+    zero: directions that the dynamics damp decay geometrically into subnormal numbers,
+    whose arithmetic is ~100× slower (every FLUSH_EVERY steps is enough: no entry falls
+    from FLUSH·max|Ŝ| to the subnormal range in so few steps)."""
+    Mh, KM, E, EG, Dm, GD = w
     n, q = Phi.shape[0], Gw.shape[1]
-    np.dot(Phi, Shat, T)            # T = ΦŜ_{k−1}
-    np.dot(T, Phi.T, Mh)            # M̂ = ΦŜΦᵀ
-    _symmetrize(Mh)
-    np.dot(M, T, GKM)               # ∂Φ += 2 M T
-    for i in range(n):
-        for j in range(n):
-            Phat[i, j] += 2.0 * GKM[i, j]
-    if q == 0:
-        Shat[:, :] = Mh
-        _flush_tiny(Shat)
-        return
-    np.dot(K, Mh, KM)               # K M̂ (q×n)
-    np.dot(KM, K.T, E)              # K M̂ Kᵀ
-    for a in range(q):
-        for b in range(q):
-            E[a, b] += 0.5 * Ci[a, b]
-    _symmetrize(E)
-    for a in range(q):
-        for b in range(q):
-            Qhat[a, b] += E[a, b]
-    np.dot(M, KM.T, GE)             # ∂Γw += Kᵀ − 2 M (K M̂)ᵀ
-    for i in range(n):
+    np.dot(Phi, Shat, T)
+    np.dot(T, PhiT, Mh)
+    if q > 0:
+        np.dot(K, Mh, KM)
         for a in range(q):
-            Ghat[i, a] += K[a, i] - 2.0 * GE[i, a]
-    np.dot(Gw, KM, GKM)             # Γw K M̂
-    np.dot(Gw, E, GE)               # Γw E
-    np.dot(GE, Gw.T, T)             # Γw E Γwᵀ
-    for i in range(n):              # Ŝ_k = M̂ − ΓwKM̂ − (ΓwKM̂)ᵀ + Γw E Γwᵀ
-        for j in range(n):
-            Shat[i, j] = Mh[i, j] - GKM[i, j] - GKM[j, i] + T[i, j]
-    _symmetrize(Shat)
-    _flush_tiny(Shat)
+            for j in range(n):
+                KMt[j, a] = KM[a, j]
+                Ksum[a, j] += K[a, j]
+        np.dot(K, KMt, E)
+        for a in range(q):
+            for b in range(a, q):
+                e = 0.5 * (E[a, b] + E[b, a] + Ci[a, b])
+                E[a, b] = e
+                E[b, a] = e
+            for b in range(q):
+                Qhat[a, b] += E[a, b]
+        np.dot(E, GwT, EG)
+        for a in range(q):
+            for j in range(n):
+                Dm[a, j] = 0.5 * EG[a, j] - KM[a, j]
+        np.dot(Gw, Dm, GD)
+    big = 0.0
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.5 * (Mh[i, j] + Mh[j, i])
+            if q > 0:
+                s += GD[i, j] + GD[j, i]
+            Shat[i, j] = s
+            Shat[j, i] = s
+            big = max(big, abs(s))
+    if flush:
+        tiny = big * FLUSH
+        for i in range(n):
+            for j in range(n):
+                if abs(Shat[i, j]) < tiny:
+                    Shat[i, j] = 0.0
+    if p >= 0:
+        for i in range(n):
+            for j in range(n):
+                What[p, i, j] += Shat[i, j]
 
 
 @njit(cache=True)
-def _flush_tiny(A):
-    """Entries below FLUSH·max|A| → 0. Directions of Ŝ that the dynamics damp decay
-    geometrically into subnormal numbers, whose arithmetic is ~100× slower."""
-    n = A.shape[0]
-    big = 0.0
+def _chunk_products(Mst, top, c, TB, ZB, P1, P2, Phat, Ghat):
+    """∂L/∂Φ += 2Σ M_kT_k, ∂L/∂Γw −= 2Σ M_kKMt_k over the c exact steps with slots
+    top−c+1 … top (T_k, KMt_k in the last c rows of TB, ZB, in the same order): one BLAS
+    product each, Σ_k M_kᵀX_k = [M…]ᵀ[X…] (M_k symmetric)."""
+    if c == 0:
+        return
+    n, q, ch = Mst.shape[1], ZB.shape[2], TB.shape[0]
+    A = Mst[top - c + 1:top + 1].reshape(c * n, n)
+    np.dot(A.T, TB[ch - c:].reshape(c * n, n), P1)
     for i in range(n):
         for j in range(n):
-            big = max(big, abs(A[i, j]))
-    tiny = big * FLUSH
-    for i in range(n):
-        for j in range(n):
-            if abs(A[i, j]) < tiny:
-                A[i, j] = 0.0
+            Phat[i, j] += 2.0 * P1[i, j]
+    if q > 0:
+        np.dot(A.T, ZB[ch - c:].reshape(c * n, q), P2)
+        for i in range(n):
+            for a in range(q):
+                Ghat[i, a] -= 2.0 * P2[i, a]
 
 
 @njit(cache=True)
 def _reverse(Phi, Gw, pat, slot, Mst, Kst, Cst, Minf, Kinf, Cinf, k_start, lyap_min,
              Shat, Phat, Ghat, Qhat, What):
-    """Adjoint steps k = k_start … N−1 (Ŝ = Ŝ_{k_start−1} on entry), What[p(k)] += Ŝ_k.
-
-    Frozen runs shorter than ``lyap_min`` are looped with the frozen M, K_B, C⁻¹; at a
-    longer one the sweep stops and returns its (first, last) step for the Lyapunov sums;
-    (N, N) when done."""
+    """Adjoint steps k = k_start … N−1 (Ŝ = Ŝ_{k_start−1} on entry). Step k is the
+    smoother's downdate k → k−1: slot[k−1] ≥ 0 its stored M_k (Mst), K_B (Kst), C_k⁻¹ (Cst),
+    −1 frozen (Minf, Kinf, Cinf). The M_k-products of runs of exact steps are taken
+    ADJ_CHUNK steps at a time (:func:`_chunk_products`); those of frozen steps through
+    Σ T_k, Σ KMt_k. Frozen runs shorter than ``lyap_min`` are looped; at a longer one the
+    sweep stops and returns its (first, last) step for the Lyapunov sums; (N, N) when
+    done."""
     N, n, q = pat.shape[0], Phi.shape[0], Gw.shape[1]
-    T = np.zeros((n, n))
-    Mh = np.zeros((n, n))
-    KM = np.zeros((q, n))
-    E = np.zeros((q, q))
-    GKM = np.zeros((n, n))
-    GE = np.zeros((n, q))
+    ch = ADJ_CHUNK
+    TB, ZB = np.empty((ch, n, n)), np.empty((ch, n, q))
+    T, KMt = np.empty((n, n)), np.empty((n, q))
+    w = (np.empty((n, n)), np.empty((q, n)), np.empty((q, q)), np.empty((q, n)),
+         np.empty((q, n)), np.empty((n, n)))
+    PhiT, GwT = np.ascontiguousarray(Phi.T), np.ascontiguousarray(Gw.T)
+    P1, P2 = np.empty((n, n)), np.empty((n, q))
+    Tsum, Zsum, Ksum = np.zeros((n, n)), np.zeros((n, q)), np.zeros((q, n))
+    top = -1
+    c = 0
+    b = N
     k = k_start
     while k < N:
-        sl = slot[k]
+        sl = slot[k - 1]
         if sl >= 0:
-            _adjoint_step(Phi, Gw, Mst[sl], Kst[sl], Cst[sl], Shat, T, Mh, KM, E, GKM, GE,
-                          Phat, Ghat, Qhat)
-            p = pat[k]
-            if p >= 0:
-                for i in range(n):
-                    for j in range(n):
-                        What[p, i, j] += Shat[i, j]
+            if c == ch or (c > 0 and sl != top - c):
+                _chunk_products(Mst, top, c, TB, ZB, P1, P2, Phat, Ghat)
+                c = 0
+            if c == 0:
+                top = sl
+            r = ch - 1 - c
+            _adjoint_step(Phi, PhiT, Gw, GwT, Kst[sl], Cst[sl], Shat, TB[r], ZB[r], w, Qhat,
+                          Ksum, What, pat[k], k % FLUSH_EVERY == 0)
+            c += 1
             k += 1
             continue
         b = k
-        while b + 1 < N and slot[b + 1] == -1:
+        while b + 1 < N and slot[b] == -1:
             b += 1
         if b - k + 1 >= lyap_min:
-            return k, b
+            break
         for j_ in range(k, b + 1):
-            _adjoint_step(Phi, Gw, Minf, Kinf, Cinf, Shat, T, Mh, KM, E, GKM, GE,
-                          Phat, Ghat, Qhat)
-            p = pat[j_]
+            _adjoint_step(Phi, PhiT, Gw, GwT, Kinf, Cinf, Shat, T, KMt, w, Qhat, Ksum, What,
+                          pat[j_], j_ % FLUSH_EVERY == 0)
             for i in range(n):
                 for j in range(n):
-                    What[p, i, j] += Shat[i, j]
+                    Tsum[i, j] += T[i, j]
+                for a in range(q):
+                    Zsum[i, a] += KMt[i, a]
         k = b + 1
+    _chunk_products(Mst, top, c, TB, ZB, P1, P2, Phat, Ghat)
+    np.dot(Minf, Tsum, P1)
+    for i in range(n):
+        for j in range(n):
+            Phat[i, j] += 2.0 * P1[i, j]
+    if q > 0:
+        np.dot(Minf, Zsum, P2)
+        for i in range(n):
+            for a in range(q):
+                Ghat[i, a] += Ksum[a, i] - 2.0 * P2[i, a]
+    if k < N:
+        return k, b
     return N, N
 
 
@@ -334,31 +268,33 @@ def _full_pattern(masks):
     return int(full[0]) if full.size else -2
 
 
-def _log_det(system, maneuver, P0inv, x0_known=False, steady=False):
+def _log_det(system, maneuver, P0inv, x0_known=False, steady=False, bp=None):
+    """(L, G, LogDetInfo) from the smoother's backward pass ``bp`` with pivots (one is run
+    when None: it reads z, but L does not depend on it)."""
+    if bp is None:
+        n = system.Phi.shape[0]
+        bp = smooth(system, maneuver, np.zeros(n), P0inv, steady=steady, x0_known=x0_known,
+                    pivots=True).backward
     Phi = np.ascontiguousarray(system.Phi, dtype=float)
     Gw = np.ascontiguousarray(system.Gamma_w, dtype=float)
     H = np.ascontiguousarray(system.H, dtype=float)
     Q, R = np.asarray(system.Q, dtype=float), np.asarray(system.R, dtype=float)
     N, n, q = maneuver.N, Phi.shape[0], Gw.shape[1]
     pat, masks = maneuver.patterns
-    W, _, Rt = pattern_matrices(H, R, masks)
+    _, _, Rt = pattern_matrices(H, R, masks)
     full = _full_pattern(masks)
     Qinv = _spd_inv(Q) if q else np.zeros((0, 0))
     steps = max(N - 1, 0)
-    room = min(steps, STEADY_ROOM) if steady else steps
-    S00, Sinf, Minf = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
-    Kinf, Cinf = np.zeros((q, n)), np.zeros((q, q))
-    while True:
-        Mst, Kst, Cst = np.empty((room, n, n)), np.empty((room, q, n)), np.empty((room, q, q))
-        slot = np.full(N, -2, dtype=np.int64)
-        status, used, nfrozen, ldsum, ldinf = _backward_logdet(
-            Phi, Gw, Qinv, W, pat, full, FREEZE_TOL if steady else 0.0, Mst, Kst, Cst, slot,
-            S00, Sinf, Minf, Kinf, Cinf)
-        if status == -2:
-            raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
-        if status == 0:
-            break
-        room = steps        # slow convergence or many gaps: keep every exact step
+    piv, S00 = bp.pivots, bp.S0
+    used = piv.M.shape[0]
+    nfrozen = int(np.count_nonzero(bp.slot == -1))
+    first = int(piv.first[0])
+    ldsum = float(np.sum(piv.ld))
+    if first >= 0:
+        Minf, Kinf, Cinf = piv.M[first], bp.KBc, piv.Ci[first]
+        ldsum += nfrozen * float(piv.ld[first])
+    else:
+        Minf, Kinf, Cinf = np.zeros((n, n)), np.zeros((q, n)), np.zeros((q, q))
 
     # value: everything of the NLL but J*
     L = 0.5 * ldsum
@@ -405,8 +341,8 @@ def _log_det(system, maneuver, P0inv, x0_known=False, steady=False):
             lyap_min = N + 1                       # no fixed point: loop every step
     k = 1
     while k < N:
-        a, b = _reverse(Phi, Gw, pat, slot, Mst, Kst, Cst, Minf, Kinf, Cinf, k, lyap_min,
-                        Shat, Phat, Ghat, Qhat, What)
+        a, b = _reverse(Phi, Gw, pat, bp.slot, piv.M, bp.KB, piv.Ci, Minf, Kinf, Cinf, k,
+                        lyap_min, Shat, Phat, Ghat, Qhat, What)
         if a >= N:
             break
         if Xinf is None:
@@ -472,7 +408,7 @@ def log_det_terms(system, maneuver, P0inv, x0_known=False, steady=False):
     Returns (L, G), G = {"Phi", "Gamma_u" (zeros), "Gamma_w", "H", "D" (zeros), "Q", "R"}
     (+ "P0inv" when P0inv is given and x_0 is not known), ∂L/∂X with dL = ⟨G_X, dX⟩_F
     (symmetric X: for symmetric dX, G_X symmetric); ``model.pull_back(theta, G)`` maps G to
-    ∂L/∂θ.
+    ∂L/∂θ. Runs one smoothing pass for its pivots (L does not depend on z).
     """
     L, G, _ = _log_det(system, maneuver, P0inv, x0_known, steady)
     return L, G
@@ -484,13 +420,14 @@ def negative_log_likelihood(system, maneuver, x0bar, P0inv, x0_known=False, stea
 
     J* and its envelope gradients come from one :func:`idbench.smoother.smooth` pass
     (Φ, Γu, Γw, H, D: :func:`idbench.smoother.gradient_matrices`; Q: −½Σ Q⁻¹ŵ_kŵ_kᵀQ⁻¹;
-    R: −½Σ r_kr_kᵀ, r_k = R̃ν̂_k; P_0⁻¹: ½(x̂_0 − x̄_0)(x̂_0 − x̄_0)ᵀ), L from
-    :func:`log_det_terms`. Returns (NLL, G) with G keyed "Phi", "Gamma_u", "Gamma_w", "H",
-    "D", "Q", "R" (+ "P0inv" as :func:`log_det_terms`), same conventions. ``keep``: a list
-    that receives the smoothed x̂_0; ``workspace``: see :class:`idbench.smoother.Workspace`.
+    R: −½Σ r_kr_kᵀ, r_k = R̃ν̂_k; P_0⁻¹: ½(x̂_0 − x̄_0)(x̂_0 − x̄_0)ᵀ), L and its gradient
+    (:func:`log_det_terms`) from the pivots that pass keeps and one adjoint sweep. Returns
+    (NLL, G) with G keyed "Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R" (+ "P0inv" as
+    :func:`log_det_terms`), same conventions. ``keep``: a list that receives the smoothed
+    x̂_0; ``workspace``: see :class:`idbench.smoother.Workspace`.
     """
     sm = smooth(system, maneuver, x0bar, P0inv, steady=steady, x0_known=x0_known,
-                workspace=workspace)
+                workspace=workspace, pivots=True)
     if keep is not None:
         keep.append(sm.x[0].copy())
     G = gradient_matrices(sm, maneuver.u)
@@ -504,7 +441,7 @@ def negative_log_likelihood(system, maneuver, x0bar, P0inv, x0_known=False, stea
         GQ = np.zeros((0, 0))
     d = sm.x[0] - np.asarray(x0bar, dtype=float)
     cost = sm.cost
-    L, GL, _ = _log_det(system, maneuver, P0inv, x0_known, steady)
+    L, GL, _ = _log_det(system, maneuver, P0inv, x0_known, steady, bp=sm.backward)
     out = {k: G[k] + GL[k] for k in ("Phi", "Gamma_u", "Gamma_w", "H", "D")}
     out["Q"] = 0.5 * (GQ + GQ.T) + GL["Q"]
     out["R"] = 0.5 * (GR + GR.T) + GL["R"]

@@ -2,14 +2,14 @@
 (docs/methods.md §2)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
 
 from . import kernels
-from .kernels import (ChunkMaps, Dynamics, FrozenMaps, Gains, Information, Measurement, Record,
-                      Rows, Trajectory)
+from .kernels import (ChunkMaps, Dynamics, FrozenMaps, Gains, Information, Measurement,
+                      Pivots, Record, Rows, Trajectory)
 from .linalg import spd_inverse, spd_solve, sym
 from .data import measurement_patterns as patterns  # noqa: F401  (re-exported)
 
@@ -22,6 +22,8 @@ class Smoothed:
     λ_k = ∇V_k(x̂_k); r (N, m) weighted residuals R⁻¹ν̂_k (0 where missing); cost J*.
     The time-invariant engine also leaves ``G`` = Σ_k [λ_{k+1}; r_k][x̂_k; u_k; ŵ_k]ᵀ, whose
     blocks are every gradient matrix for the input ``u`` (:func:`gradient_matrices`).
+    ``backward``: the :class:`BackwardPass` when its pivots were asked for (the exact
+    likelihood, idbench.likelihood).
     """
     x: np.ndarray
     w: np.ndarray
@@ -30,6 +32,7 @@ class Smoothed:
     cost: float
     G: np.ndarray | None = field(default=None, repr=False, compare=False)
     u: np.ndarray | None = field(default=None, repr=False, compare=False)
+    backward: BackwardPass | None = field(default=None, repr=False, compare=False)
 
 
 def pattern_matrices(H, R, masks):
@@ -68,13 +71,16 @@ def _spd_inverse_cached(raw, n):
     return out
 
 
-def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspace=None):
+def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspace=None,
+           pivots=False):
     """Backward information filter + forward smoother of docs/methods.md §2 on one maneuver.
 
     ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
     freezes the gains where the backward Riccati recursion has converged (see
     :func:`backward_pass`): the same result to ~1e-13, at O(n²) per sample on long records.
     ``workspace``: a :class:`Workspace` whose arrays the result may occupy (see there).
+    ``pivots``: also keep what the log-determinant needs (:func:`backward_pass`), in the
+    result's ``backward``.
     """
     pat, masks = maneuver.patterns
     W, L, Rt = pattern_matrices(system.H, system.R, masks)
@@ -82,7 +88,8 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspa
     return smooth_arrays(system.Phi[None], system.Gamma_u, system.Gamma_w, system.H[None],
                          system.D, system.Q, W, L, Rt, pat, maneuver.u, maneuver.z,
                          x0bar, P0inv, steady=steady, x0_known=x0_known,
-                         full=int(full[0]) if full.size else -2, workspace=workspace)
+                         full=int(full[0]) if full.size else -2, workspace=workspace,
+                         pivots=pivots)
 
 
 @dataclass(frozen=True)
@@ -94,7 +101,9 @@ class BackwardPass:
     Time invariant (:func:`kernels.backward_filter`): ``wB`` holds w_B of the exact steps
     only (by slot), ``Y`` (N, n) is y_{k|k}, ``srow``/``Sck`` tell where S_{k|k} is S∞
     (``Sinf``) or stored (anchors of λ), ``Kwc`` is the frozen map K_w = C⁻¹Γwᵀ
-    (w_B(k) = K_w y_{k+1|k+1}), ``frozen`` whether any sample froze.
+    (w_B(k) = K_w y_{k+1|k+1}), ``frozen`` whether any sample froze, ``pivots`` the
+    exact steps' M_k, C_k⁻¹, ln|C_k| (:class:`kernels.Pivots`, trimmed to the steps used)
+    when asked for.
     """
     S0: np.ndarray
     y0: np.ndarray
@@ -110,6 +119,7 @@ class BackwardPass:
     Kwc: np.ndarray | None = None
     Q: np.ndarray | None = None
     frozen: bool = False
+    pivots: Pivots | None = None
 
     @property
     def exact_steps(self):
@@ -151,7 +161,8 @@ SHORT_RECORD = 128      # up to this length the plain loop kernels are faster (n
                         # set-up per chunk): the paper's 31-sample example lives here
 
 
-def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, workspace=None):
+def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, workspace=None,
+                  pivots=False):
     """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n).
 
     ``steady``: freeze the gains once the backward Riccati recursion has converged (to
@@ -161,6 +172,9 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
     Time invariant (Φ one slice) and longer than SHORT_RECORD: :func:`kernels.backward_filter`,
     whose frozen samples cost one n×n product in the loop plus BLAS products over chunks of
     the record; short records and time-varying Φ(k): :func:`kernels.backward_information`.
+    ``pivots`` (time-invariant Φ, any length): :func:`kernels.backward_filter` also stores
+    M_k, C_k⁻¹ and ln|C_k| of every exact step for the log-determinant (docs/methods.md §7),
+    in arrays lent by ``workspace``.
     """
     N = z.shape[0]
     n, q = Phis.shape[1], Gw.shape[1]
@@ -170,7 +184,7 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
     KBc, Kwc = np.zeros((q, n)), np.zeros((q, n))
     room = min(steps, STEADY_ROOM) if steady else steps
     dyn, info, rec = Dynamics(Phis, Gu, Gw, Qinv), Information(W, L, D, pat, full), Record(u, z)
-    if Phis.shape[0] > 1 or N <= SHORT_RECORD:
+    if Phis.shape[0] > 1 or (N <= SHORT_RECORD and not pivots):
         wB = np.zeros((steps, q))
         while True:
             KB = np.zeros((room, q, n))
@@ -188,16 +202,26 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
         KB = np.empty((room, q, n))
         wB = np.empty((room, q))
         Sck = np.empty(((room + 1) // ANCHOR_EVERY + 2, n, n))
+        piv = _pivots(workspace, room, n, q) if pivots else None
         used, nck, frozen = kernels.backward_filter(
             dyn, info, rec, Gains(KB, wB, slot, KBc, Kwc), Rows(Y, srow, Sck, S0), maps,
-            FREEZE_TOL if steady else 0.0, ANCHOR_EVERY, CHUNK)
+            FREEZE_TOL if steady else 0.0, ANCHOR_EVERY, CHUNK, piv)
         if used == -2:
             raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
         if used >= 0:
             return BackwardPass(S0, Y[0].copy(), KB[:used], slot, KBc, wB[:used], Qinv,
                                 Y=Y, srow=srow, Sck=Sck[:nck], Sinf=Sinf, Kwc=Kwc, Q=Q,
-                                frozen=bool(frozen))
+                                frozen=bool(frozen),
+                                pivots=Pivots(piv.M[:used], piv.Ci[:used], piv.ld[:used],
+                                              piv.first) if pivots else None)
         room = steps  # slow convergence or many gaps: keep every exact step
+
+
+def _pivots(workspace, room, n, q):
+    """:class:`kernels.Pivots` with room for ``room`` exact steps."""
+    return Pivots(_take(workspace, "pivot_M", (room, n, n)),
+                  _take(workspace, "pivot_Ci", (room, q, q)), _take(workspace, "pivot_ld", (room,)),
+                  np.full(1, -1, dtype=np.int64))
 
 
 def initial_state(bp, x0bar, P0inv, x0_known=False):
@@ -288,14 +312,15 @@ def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0i
 
 
 def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
-                  x0_known=False, full=-2, workspace=None):
+                  x0_known=False, full=-2, workspace=None, pivots=False):
     """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother).
     ``full`` is the index of the all-outputs pattern (−2: none; nothing freezes)."""
     bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=steady,
-                       workspace=workspace)
+                       workspace=workspace, pivots=pivots)
     x0 = initial_state(bp, x0bar, P0inv, x0_known)
-    return forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
-                        x0bar=x0bar, P0inv=None if x0_known else P0inv, workspace=workspace)
+    sm = forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
+                      x0bar=x0bar, P0inv=None if x0_known else P0inv, workspace=workspace)
+    return replace(sm, backward=bp) if pivots else sm
 
 
 def gradient_matrices(sm, u):

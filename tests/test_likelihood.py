@@ -311,6 +311,34 @@ def test_steady_equals_exact_on_a_long_record(kind):
         assert nll_e == pytest.approx(quad + 0.5 * logdet + 0.5 * count * LN2PI, rel=1e-9)
 
 
+@pytest.mark.parametrize("steady", [False, True])
+def test_gradient_on_a_long_record_against_the_kalman_filter(steady):
+    """Longer than the adjoint's BLAS chunks (ADJ_CHUNK exact steps), with missing channels,
+    a gap and (steady) frozen runs both looped and summed by Lyapunov equations: the
+    gradient against central differences of the Kalman filter's likelihood."""
+    import idbench.likelihood as lk
+    rng, system, u, z = random_case(51, 3, 2, 2, 2, 700, missing=False)
+    assert z.shape[0] > 3 * lk.ADJ_CHUNK
+    z[[90, 333], 0] = np.nan
+    z[400:405] = np.nan
+    man = make_maneuver(u, z)
+    x0bar, P0inv, _, P0, _ = prior("proper", rng, 3)
+
+    def kf(s):
+        _, _, quad, logdet, count = kalman(s, man, x0bar, P0)
+        return quad + 0.5 * logdet + 0.5 * count * LN2PI
+
+    nll, G = negative_log_likelihood(system, man, x0bar, P0inv, steady=steady)
+    assert nll == pytest.approx(kf(system), rel=1e-10)
+    _, _, info = _log_det(system, man, P0inv, steady=steady)
+    if steady:
+        assert info.lyapunov_runs >= 2 and info.frozen_steps > 500
+        assert info.exact_steps + info.frozen_steps == 699
+    else:
+        assert info.exact_steps == 699
+    assert_gradients(G, central_differences(kf, system))
+
+
 def test_no_process_noise():
     """q = 0: only the x_0 block and the measurements (ln|AᵀA| = ln|S_{0|0} + P_0⁻¹|)."""
     rng = np.random.default_rng(3)

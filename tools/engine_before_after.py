@@ -5,7 +5,7 @@ BEFORE is a git worktree of the commit at the start of the session (default 7a54
 pool in idbench/smoother.py); AFTER is the working tree this file lives in (methods in
 ``idbench.methods``, a workspace per Problem). For each tree a child process of this same
 script (``--child``) runs with PYTHONPATH = that tree only and OMP/OPENBLAS/MKL threads = 1
-(and threadpoolctl's limit of 1 inside), and times with ``time.process_time`` three calls
+(and threadpoolctl's limit of 1 inside), and times with ``time.process_time`` the calls
 on the 12-state BO-105 model (p = 58, ``idbench.perf.bo105_model(58)``) and the long
 records ``idbench.perf.long_record(N)``:
 
@@ -14,12 +14,16 @@ records ``idbench.perf.long_record(N)``:
 * ``si-exact``: the same with ``steady=False`` (exact time-varying pass);
 * ``feml-steady``: ``get_method("filter-error-ml").evaluate(problem, θ0, options)`` with
   steady_state=true, sensitivity=analytic (and gradient=sensitivity where that option
-  exists: AFTER's working tree has it, default adjoint; BEFORE has no such option).
+  exists: AFTER's working tree has it, default adjoint; BEFORE has no such option);
+* ``sml-exact`` / ``sml-steady`` (with ``--calls``; both trees need the method):
+  ``get_method("smoothing-ml").evaluate(problem, θ0, options)`` with steady_state=false /
+  true — the exact likelihood's cost + gradient. With ``si-exact`` (``si-steady``) in the
+  same run, the report adds its ratio to the smoothing pass, per tree.
 
 Each (call, N) has its own Problem, built once and reused for the warm-up call and every
 repeat (the old code reused its global pool, the new one the Problem's workspace). Numba is
 compiled first on a 200-sample record, then every (call, N) is called once untimed; the
-repeats rotate the order of the three calls. Children alternate BEFORE/AFTER for several
+repeats rotate the order of the calls. Children alternate BEFORE/AFTER for several
 rounds (the order flips each round). The child removes the editable-install finder of the
 venv from sys.meta_path, and in the BEFORE tree ignores the installed ``idbench.methods``
 entry points (they name modules of the AFTER tree); it checks that idbench, the method
@@ -28,6 +32,8 @@ and |∇J| so that both trees are seen to compute the same thing.
 
     .venv/bin/python tools/engine_before_after.py            # ≈ 5 min on 2 cores
     .venv/bin/python tools/engine_before_after.py --rounds 3 --repeats 3 --sizes 10000
+    .venv/bin/python tools/engine_before_after.py --commit HEAD --calls si-exact,sml-exact \
+        --sizes 10000,100000 --out /tmp/sml_before_after
 
 writes results/engine_before_after.csv and results/engine_before_after.md.
 """
@@ -51,7 +57,10 @@ BEFORE_COMMIT = "7a54167"
 CALLS = ("si-steady", "si-exact", "feml-steady")
 CALL_TEXT = {"si-steady": "smoothing pass, steady, + all gradients",
              "si-exact": "smoothing pass, exact, + all gradients",
-             "feml-steady": "filter-error-ml steady analytic gradient"}
+             "feml-steady": "filter-error-ml steady analytic gradient",
+             "sml-exact": "smoothing-ml exact (time-varying) cost + gradient",
+             "sml-steady": "smoothing-ml steady cost + gradient"}
+RATIOS = (("sml-exact", "si-exact"), ("sml-steady", "si-steady"))
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 WARMUP_N = 200
 CHEAP_S = 0.5        # calls below this many CPU seconds get cheap_factor × the repeats
@@ -106,7 +115,7 @@ def child(tree, root, other, sizes, repeats, cheap_factor):
     if not _under(idbench.__file__, root):
         raise SystemExit(f"{tree}: imported idbench from {idbench.__file__}, not {root}")
     import idbench.method as idm
-    if tree == "before":
+    if tree == "before" and not (root / "idbench" / "methods").is_dir():
         class _NoEntryPoints:   # the installed entry points belong to the AFTER tree
             @staticmethod
             def entry_points(**kw):
@@ -125,24 +134,33 @@ def child(tree, root, other, sizes, repeats, cheap_factor):
     if "gradient" in ml.all_options():
         ml_opts["gradient"] = "sensitivity"
     ml_parsed = ml.parse_options(ml_opts)
+    if any(k.startswith("sml-") for k in CALLS):
+        sml = get_method("smoothing-ml")
+        sml_parsed = {k: sml.parse_options({"steady_state": "true" if k == "sml-steady"
+                                            else "false"}) for k in ("sml-exact", "sml-steady")}
     _, model = bo105_model(58)
     if (model.n, model.p) != (12, 58):
         raise SystemExit(f"{tree}: BO-105 model has n = {model.n}, p = {model.p}")
     theta = model.theta0
 
     def pooled_ids(probs):
-        """ids of the record-length arrays kept between calls: BEFORE's global pool,
-        AFTER's workspaces of these Problems."""
-        if tree == "before":
+        """ids of the record-length arrays kept between calls: the old layout's global pool
+        (BEFORE = 7a54167), otherwise the workspaces of these Problems."""
+        if hasattr(sys.modules["idbench.smoother"], "_BUFFERS"):
             return {id(v) for v in sys.modules["idbench.smoother"]._BUFFERS._held.values()}
         return {id(v) for p in probs.values() for v in p.workspace._held.values()}
 
     def make_calls(man):
         probs = {k: Problem(model, Dataset.of([man])) for k in CALLS}
-        return probs, {
+        make = {
             "si-steady": lambda: cost_and_gradient(probs["si-steady"], theta, steady=True),
             "si-exact": lambda: cost_and_gradient(probs["si-exact"], theta, steady=False),
-            "feml-steady": lambda: ml.evaluate(probs["feml-steady"], theta, ml_parsed)}
+            "feml-steady": lambda: ml.evaluate(probs["feml-steady"], theta, ml_parsed),
+            "sml-exact": lambda: sml.evaluate(probs["sml-exact"], theta,
+                                              sml_parsed["sml-exact"]),
+            "sml-steady": lambda: sml.evaluate(probs["sml-steady"], theta,
+                                               sml_parsed["sml-steady"])}
+        return probs, {k: make[k] for k in CALLS}
 
     samples = {k: {} for k in CALLS}
     checks = {k: {} for k in CALLS}
@@ -230,7 +248,8 @@ def run_child(tree, root, other, sizes, repeats, cheap_factor):
     env.pop("PYTHONHOME", None)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", tree, "--root", str(root),
            "--other", str(other), "--sizes", ",".join(map(str, sizes)),
-           "--repeats", str(repeats), "--cheap-factor", str(cheap_factor)]
+           "--repeats", str(repeats), "--cheap-factor", str(cheap_factor),
+           "--calls", ",".join(CALLS)]
     t0 = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root)
     if out.returncode:
@@ -256,6 +275,7 @@ def bootstrap_ratio(a, b, n=4000, seed=1):
 
 
 def main(argv=None):
+    global CALLS
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--child", choices=("before", "after"))
     ap.add_argument("--root")
@@ -268,7 +288,12 @@ def main(argv=None):
     ap.add_argument("--commit", default=BEFORE_COMMIT)
     ap.add_argument("--keep-worktree", action="store_true")
     ap.add_argument("--out", default=str(AFTER_ROOT / "results"))
+    ap.add_argument("--calls", default=",".join(CALLS),
+                    help=f"comma-separated, of {', '.join(CALL_TEXT)}")
     a = ap.parse_args(argv)
+    CALLS = tuple(a.calls.split(","))
+    if not CALLS or any(k not in CALL_TEXT for k in CALLS):
+        ap.error(f"--calls: each of {', '.join(CALL_TEXT)}")
     sizes = [int(float(s)) for s in a.sizes.split(",")]
     if a.child:
         return child(a.child, a.root, a.other, sizes, a.repeats, a.cheap_factor)
@@ -340,6 +365,22 @@ def main(argv=None):
                          f"{1e3 * b75:.2f}) | {1e3 * ma:.2f} ({1e3 * a25:.2f}–{1e3 * a75:.2f}) "
                          f"| **{ratio:.3f}** | {lo:.3f}–{hi:.3f} | {min(pr):.3f}–{max(pr):.3f} "
                          f"| {len(b)} / {len(af)} | {ok} |")
+    ratio_lines = []
+    for num, den in RATIOS:
+        if num not in CALLS or den not in CALLS:
+            continue
+        ratio_lines += ["", f"**{CALL_TEXT[num]} / {CALL_TEXT[den]}**, same tree, same run "
+                        "(median over all its children; range of the per-child ratios of "
+                        "medians):", "", "| tree | N | ratio | per-child |", "|---|---|---|---|"]
+        for t in roots:
+            for N in sizes:
+                r = (statistics.median(pooled[(t, num, N)])
+                     / statistics.median(pooled[(t, den, N)]))
+                pc = [statistics.median(res["samples"][num][str(N)])
+                      / statistics.median(res["samples"][den][str(N)])
+                      for res in runs if res["tree"] == t]
+                ratio_lines.append(f"| {t.upper()} | {N:,} | **{r:.2f}×** | "
+                                   f"{min(pc):.2f}–{max(pc):.2f} |")
     same = []
     for k in CALLS:
         for N in sizes:
@@ -379,7 +420,7 @@ def main(argv=None):
           "Process CPU time per call, BO-105 (n = 12, m = 11, nu = 5, p = 58) at θ0: "
           "medians (first–third quartile) over all children of a tree; "
           f"{a.rounds} rounds × {a.repeats} repeats per child ({a.cheap_factor}× the repeats "
-          f"for calls under {CHEAP_S} s).", ""] + table + ["",
+          f"for calls under {CHEAP_S} s).", ""] + table + ratio_lines + ["",
           "**Requirement (engine speed within 5 %)**: "
           + ("met for every call and size" if all(verdicts) else "**not met** for every call")
           + " (median after/before ≤ 1.05; “CI reaches above 1.05” means this run cannot "
@@ -408,7 +449,7 @@ def main(argv=None):
           f"(seed 7), compiled on a {WARMUP_N}-sample record, then per N made one Problem per "
           "call, reused for all its calls (BEFORE: the global refcount buffer pool; AFTER: "
           "the Problem's workspace), one untimed call each, then the timed repeats with the "
-          "three calls in rotating order, `gc.collect()` before each, `time.process_time` "
+          "calls in rotating order, `gc.collect()` before each, `time.process_time` "
           "around each. Calls: `smoothing_id.cost_and_gradient(problem, θ0, steady=True)` "
           "and `steady=False`; `get_method('filter-error-ml').evaluate(problem, θ0, options)` "
           f"with {first['before']['ml_options']} in BEFORE and "
