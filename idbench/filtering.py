@@ -34,8 +34,11 @@ from numba import njit
 from .kernels import cholesky_inplace as _chol
 from .kernels import covariance_predict, joseph_update
 from .linalg import sym
-from scipy.linalg import (LinAlgError, cho_factor, cho_solve, solve_discrete_are,
-                          solve_discrete_lyapunov, solve_triangular)
+from scipy.linalg import (LinAlgError, cho_factor, cho_solve, lu_factor, lu_solve,
+                          solve_discrete_are, solve_discrete_lyapunov, solve_triangular)
+
+
+TINY = np.finfo(np.float64).tiny     # the smallest normal double (below: subnormal)
 
 
 class FilterError(ValueError):
@@ -144,7 +147,6 @@ def stacked_recursion(Af, pat, force, dX, dXs):
     (a decaying initial-state sensitivity would otherwise pass through them slowly).
     """
     n, B, p = force.shape
-    tiny = np.finfo(np.float64).tiny
     n4 = n - n % 4
     for j in range(B):
         A = Af[pat[j]]
@@ -164,7 +166,7 @@ def stacked_recursion(Af, pat, force, dX, dXs):
                 for i in range(p):
                     dX[r, i] += a0 * dXs[l, j, i]
             for i in range(p):
-                if abs(dX[r, i]) < tiny:
+                if abs(dX[r, i]) < TINY:
                     dX[r, i] = 0.0
 
 
@@ -343,24 +345,56 @@ def _flush(X):
     covariance passes through them, and one in a nominal matrix slows its product with all
     p sensitivities by the processor's subnormal assists (2× on BO-105). No other value
     changes."""
-    tiny = np.finfo(np.float64).tiny
     F = X.reshape(X.size)
     for i in range(F.size):
-        if F[i] != 0.0 and abs(F[i]) < tiny:
+        if F[i] != 0.0 and abs(F[i]) < TINY:
             F[i] = 0.0
 
 
 @njit(cache=True)
-def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, dpairs, mask,
-                     u, z, k0, k1, x, P, dX, dP, exact, store, de, eps, A, g):
+def _mm(A, B, out):
+    """out = A B: BLAS (np.dot) for the products with all p sensitivities, a loop for small
+    ones (a BLAS call costs more than a few hundred multiply-adds)."""
+    if A.shape[0] * A.shape[1] * B.shape[1] > 256:
+        np.dot(A, B, out)
+        return
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            out[i, j] = 0.0
+        for l in range(A.shape[1]):
+            a = A[i, l]
+            if a != 0.0:
+                for j in range(B.shape[1]):
+                    out[i, j] += a * B[l, j]
+
+
+@njit(cache=True)
+def _pairs(T):
+    """The (a, l) with some T[a, l, i] ≠ 0, as rows of an int array."""
+    out = np.zeros((T.shape[0] * T.shape[1], 2), dtype=np.int64)
+    k = 0
+    for a in range(T.shape[0]):
+        for l in range(T.shape[1]):
+            for i in range(T.shape[2]):
+                if T[a, l, i] != 0.0:
+                    out[k, 0] = a
+                    out[k, 1] = l
+                    k += 1
+                    break
+    return out[:k]
+
+
+@njit(cache=True)
+def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, z, k0, k1,
+                     x, P, dX, dP, exact, store, de, eps, A, g):
     """Exact sensitivities of the time-varying filter for all p parameters at once, on
     samples k0..k1-1 (the derivative of the Riccati recursion, docs/methods.md §3).
 
     Runs the nominal filter (``x``, ``P`` carried, as :func:`tv_filter`) beside the stacked
     sensitivities, the parameter index last: ∂X̄ (n, p) and ∂P (n, n, pc) for the pc
     parameters that move a covariance (∂Φ, ∂Γw or ∂H ≠ 0; they come first, the others have
-    ∂P = 0; ``dPhi``, ``dH``, ``dGQG`` hold those pc, ``dGu``, ``dD`` all p; ``hpairs``,
-    ``dpairs`` the (channel, state) and (channel, input) pairs where some ∂H, ∂D ≠ 0). With
+    ∂P = 0; ``dPhi``, ``dH``, ``dGQG`` hold those pc, ``dGu``, ``dD`` all p; only the
+    (channel, state) and (channel, input) pairs where some ∂H, ∂D ≠ 0 are visited). With
     H, K, ∂H at the measured channels (zero rows / columns elsewhere), A_u = I − KH,
     A_f = ΦA_u, w = Σ⁻¹e, v = Hᵀw, Ω = ½(Σ⁻¹ − wwᵀ):
 
@@ -389,8 +423,14 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
     pc = dP.shape[2]
     w2 = m * (m + 1) // 2
     c2 = np.sqrt(0.5)
+    for X in (Phi, Gu, Gw, H, D, Q, R):          # subnormal constants (see _flush)
+        _flush(X)
+    for X in (dPhi, dGu, dH, dD, dGQG):
+        _flush(X)
     has_dGQG = np.any(dGQG != 0.0)
-    tiny = np.finfo(np.float64).tiny
+    tiny = TINY
+    hpairs = _pairs(dH)
+    dpairs = _pairs(dD)
     PhiT = np.ascontiguousarray(Phi.T)
     GQG = np.dot(np.dot(Gw, Q), Gw.T)
     # nominal filter, compact in the measured channels for the factorization
@@ -470,9 +510,9 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
         # -- nominal measurement update (channel positions; factor on the measured ones)
         _flush(P)
         _flush(x)
-        np.dot(P, HmT, PHm)
-        np.dot(Hm, P, HmP)                      # (PHᵀ)ᵀ
-        np.dot(Hm, PHm, Sg)
+        _mm(P, HmT, PHm)
+        _mm(Hm, P, HmP)                      # (PHᵀ)ᵀ
+        _mm(Hm, PHm, Sg)
         for a in range(m):
             s = 0.0
             if have[a]:
@@ -517,30 +557,38 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
                 s += Km[r_, a] * ee[a]
             xh[r_] = s
         # Joseph form P_u = A_u P A_uᵀ + K R Kᵀ (as kernels.joseph_update), A_u = I − KH
-        np.dot(Km, Hm, Au)
+        _mm(Km, Hm, Au)
         for r_ in range(n):
             for c in range(n):
                 Au[r_, c] = (1.0 if r_ == c else 0.0) - Au[r_, c]
                 AuT[c, r_] = Au[r_, c]
-        np.dot(Au, P, T)
-        np.dot(T, AuT, Pu)
-        np.dot(Km, R, KR)
-        np.dot(KR, KmT, T)
+        _mm(Au, P, T)
+        _mm(T, AuT, Pu)
+        _mm(Km, R, KR)
+        _mm(KR, KmT, T)
         for r_ in range(n):
             for c in range(r_, n):
                 s = Pu[r_, c] + T[r_, c]
                 Pu[r_, c] = s
                 Pu[c, r_] = s
         # -- nominal matrices of the sensitivity recursion
-        np.dot(Phi, Au, Af)
-        np.dot(Phi, Pu, T)                      # ΦP_u
+        _mm(Phi, Au, Af)
+        _mm(Phi, Pu, T)                      # ΦP_u
         for r_ in range(n):
             for c in range(n):
                 LW[r_, c] = 0.5 * Af[r_, c]
                 LW[r_, n + c] = T[r_, c]
-        np.dot(Phi, Km, PK)
-        np.dot(HmT, wm, v)
-        np.dot(P, v, Pv)
+        _mm(Phi, Km, PK)
+        for l in range(n):
+            s = 0.0
+            for a in range(m):
+                s += HmT[l, a] * wm[a]
+            v[l] = s
+        for r_ in range(n):
+            s = 0.0
+            for l in range(n):
+                s += P[r_, l] * v[l]
+            Pv[r_] = s
         for X in (Km, KmT, PK, Au, LW):
             _flush(X)
         _flush(Af)
@@ -549,7 +597,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
         _flush(Pv)
         # -- ∂e = −H∂X̄ − ∂H x̄ − ∂D u; in the same pass over ∂H (its nonzero (channel,
         #    state) pairs): e1 = ∂H Pv, hw = ∂Hᵀw and the gradient term ⟨2ΩHP, ∂H⟩
-        np.dot(Hm, dX, d)
+        _mm(Hm, dX, d)
         for a in range(m):
             for i in range(p):
                 d[a, i] = -d[a, i]
@@ -589,7 +637,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
                 if wa != 0.0:
                     for i in range(p):
                         g[i] += wa * d[a, i]
-            np.dot(HwT, Hw, HOH)                # HᵀΩH = ½(HᵀΣ⁻¹H − vvᵀ)
+            _mm(HwT, Hw, HOH)                # HᵀΩH = ½(HᵀΣ⁻¹H − vvᵀ)
             for r_ in range(n):
                 for c in range(n):
                     HOH[r_, c] = 0.5 * (HOH[r_, c] - v[r_] * v[c])
@@ -625,12 +673,12 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
             # L⁻¹∂ΣL⁻ᵀ = S2 + S2ᵀ with S2 = ½H_w∂PH_wᵀ + L⁻¹∂H PH_wᵀ, H_w = L⁻¹H (compact
             # rows): the first term by two products (Z[b, a, i] = its [a, b]), the second
             # from the nonzero pairs of ∂H and one forward substitution
-            np.dot(Hw, dP2, V12)
+            _mm(Hw, dP2, V12)
             _blocks_transposed(V1, Stq, 0)
             for b in range(m):
                 for l in range(n):
                     Lft[b, l] = 0.5 * Hw[b, l]
-            np.dot(Lft, Stq.reshape(n, m * pc), Z.reshape(m, m * pc))
+            _mm(Lft, Stq.reshape(n, m * pc), Z.reshape(m, m * pc))
             if hpairs.shape[0] > 0:
                 for l in range(n):
                     for b in range(ms):
@@ -689,7 +737,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
             for i in range(pc):
                 t12[a, i] -= e1[a, i]
         if hpairs.shape[0] > 0:
-            np.dot(P, hw, Phw)
+            _mm(P, hw, Phw)
             for r_ in range(n):
                 for i in range(pc):
                     t12[m + r_, i] += Phw[r_, i]
@@ -698,7 +746,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
                 KA[r_, a] = Km[r_, a]
             for c in range(n):
                 KA[r_, m + c] = Au[r_, c]
-        np.dot(KA, t12, dxh)
+        _mm(KA, t12, dxh)
         for r_ in range(n):
             for i in range(p):
                 dxh[r_, i] += dX[r_, i]
@@ -706,10 +754,10 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
             break
         # -- ∂X̄' = Φ∂X̂ + ∂Φ x̂ + ∂Γu u, and ∂P' = S + Sᵀ + ∂(ΓwQΓwᵀ): S = LW·Stk with
         #    Stk = [(A_f∂P)ᵀ; (∂Φ − ΦK∂H)ᵀ] blockwise (one pass over ∂Φ for both)
-        np.dot(Phi, dxh, dX)
+        _mm(Phi, dxh, dX)
         _contract(dGu, u[k], dX, 1.0)
         if pc > 0:
-            np.dot(Af, dP2, Y12)
+            _mm(Af, dP2, Y12)
             for r_ in range(n):
                 for c in range(n):
                     xc = xh[c]
@@ -726,7 +774,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
                         if f != 0.0:
                             for i in range(pc):
                                 Stk[n + l, r_, i] -= f * dH[a, l, i]
-            np.dot(LW, Stk2, S2)
+            _mm(LW, Stk2, S2)
             for r_ in range(n):
                 for c in range(r_, n):
                     if has_dGQG:
@@ -747,7 +795,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, hpairs, d
             for c in range(nu_):
                 s += Gu[r_, c] * u[k, c]
             x[r_] = s
-        np.dot(T, PhiT, P)                      # ΦP_uΦᵀ (T = ΦP_u)
+        _mm(T, PhiT, P)                      # ΦP_uΦᵀ (T = ΦP_u)
         for r_ in range(n):
             for c in range(r_, n):
                 s = P[r_, c] + GQG[r_, c]
@@ -861,13 +909,19 @@ def steady_gains(system):
     return SteadyState(P, Pu, K, Rbar, Af)
 
 
+KRON_STATES = 20    # up to this n the p Lyapunov equations share one factorization
+
+
 def steady_derivatives(ss, system, jac):
     """∂P_i from the discrete Lyapunov equation ∂P = A_f∂PA_fᵀ + C_i (docs/methods.md §3), with
 
         C = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ − Φ(P_u∂HᵀKᵀ + K∂HP_u)Φᵀ + ∂(ΓwQΓwᵀ)     (∂R = 0: R is known)
 
-    and ∂R̄_i = ∂HPHᵀ + H∂PHᵀ + HP∂Hᵀ. ``jac`` as returned by Model.system. Returns
-    (∂P, ∂R̄), arrays (p, n, n), (p, m, m).
+    and ∂R̄_i = ∂HPHᵀ + H∂PHᵀ + HP∂Hᵀ. ``jac`` as returned by Model.system. All p equations
+    at once for n ≤ KRON_STATES: (I − A_f⊗A_f) vec ∂P_i = vec C_i, one LU factorization and
+    p right-hand sides (scipy's own direct method, factored once); one
+    solve_discrete_lyapunov per parameter above. Returns (∂P, ∂R̄), arrays (p, n, n),
+    (p, m, m).
     """
     Phi, Gw, H, Q = system.Phi, system.Gamma_w, system.H, system.Q
     P, Pu, K = ss.P, ss.Pu, ss.K
@@ -875,16 +929,22 @@ def steady_derivatives(ss, system, jac):
     n, m = Phi.shape[0], H.shape[0]
     dP = np.zeros((p, n, n))
     dRbar = np.zeros((p, m, m))
-    for i in range(p):
-        dPhi, dGw, dH = jac["Phi"][i], jac["Gamma_w"][i], jac["H"][i]
-        if not (np.any(dPhi) or np.any(dGw) or np.any(dH)):
-            continue
-        dGQG = dGw @ Q @ Gw.T
-        C = (dPhi @ Pu @ Phi.T - Phi @ (Pu @ dH.T @ K.T) @ Phi.T + dGQG)
-        C = C + C.T
-        dP[i] = sym(solve_discrete_lyapunov(ss.Af, C))
-        dHPH = dH @ P @ H.T
-        dRbar[i] = sym(dHPH + dHPH.T + H @ dP[i] @ H.T)
+    act = np.flatnonzero(covariance_parameters(jac))
+    if act.size == 0:
+        return dP, dRbar
+    dPhi, dGw, dH = (np.asarray(jac[k], dtype=float)[act] for k in ("Phi", "Gamma_w", "H"))
+    C = (dPhi @ (Pu @ Phi.T) - Phi @ (Pu @ dH.transpose(0, 2, 1) @ K.T) @ Phi.T
+         + dGw @ (Q @ Gw.T))
+    C = C + C.transpose(0, 2, 1)
+    if n <= KRON_STATES:
+        lu = lu_factor(np.eye(n * n) - np.kron(ss.Af, ss.Af))
+        X = lu_solve(lu, C.reshape(act.size, n * n).T).T.reshape(act.size, n, n)
+    else:
+        X = np.array([solve_discrete_lyapunov(ss.Af, c) for c in C])
+    dP[act] = 0.5 * (X + X.transpose(0, 2, 1))
+    dHPH = dH @ (P @ H.T)
+    R_ = dHPH + dHPH.transpose(0, 2, 1) + H @ dP[act] @ H.T
+    dRbar[act] = 0.5 * (R_ + R_.transpose(0, 2, 1))
     return dP, dRbar
 
 
@@ -944,14 +1004,17 @@ def pattern_weights(Rbar, masks):
 def _stack(d):
     """(p, rows, cols) derivatives → (rows, cols, p), C order: a nominal matrix times all p
     sensitivities is then one matrix product."""
-    return np.ascontiguousarray(np.moveaxis(np.asarray(d, dtype=float), 0, -1))
+    d = np.asarray(d, dtype=float)
+    return np.ascontiguousarray(d.transpose(tuple(range(1, d.ndim)) + (0,)))
 
 
 def _groups(pat):
     """[(pattern, sample indices or None for all)] of a chunk's patterns."""
-    if np.all(pat == pat[0]):
-        return [(int(pat[0]), None)]
-    return [(int(q), np.flatnonzero(pat == q)) for q in np.unique(pat)]
+    first = pat[0]
+    if pat.min() == first == pat.max():
+        return [(int(first), None)]
+    return [(int(q) - 1, np.flatnonzero(pat == q - 1))
+            for q in np.flatnonzero(np.bincount(pat + 1))]
 
 
 class _Buffers:
@@ -995,7 +1058,7 @@ def steady_sensitivity_chunks(system, K, dK, masks, pat, mask, jac, u, xbar, xha
         Jf[q, :, m + n:] -= (PK @ JH.reshape(m, -1)).reshape(n, n + nu_, p)
     Af[npat] = Phi
     for X in (Af, Jf, JH):
-        _flush(X)
+        X[np.abs(X) < TINY] = 0.0                          # subnormals (see _flush)
     pidx = np.where(pat < 0, npat, pat)
     dX = np.array(dX0, dtype=float, order="C")
     buf = _Buffers()
@@ -1052,8 +1115,9 @@ def weigh_sensitivities(chunks, r, W, pat, want_info):
 
 def covariance_parameters(jac):
     """Parameters that move a covariance of the filter (∂Φ, ∂Γw or ∂H ≠ 0)."""
-    return np.array([bool(np.any(jac["Phi"][i]) or np.any(jac["Gamma_w"][i])
-                          or np.any(jac["H"][i])) for i in range(jac["Phi"].shape[0])])
+    p = jac["Phi"].shape[0]
+    return np.any(np.concatenate([np.asarray(jac[k]).reshape(p, -1)
+                                  for k in ("Phi", "Gamma_w", "H")], axis=1) != 0.0, axis=1)
 
 
 def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, chunk,
@@ -1073,12 +1137,10 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
     pc = int(cov.sum())
     jp = {k: np.asarray(jac[k], dtype=float)[order] for k in ("Phi", "Gamma_u", "Gamma_w",
                                                             "H", "D")}
-    dGQG = np.einsum("iab,bc,dc->iad", jp["Gamma_w"][:pc], s.Q, s.Gamma_w)
+    dGQG = jp["Gamma_w"][:pc] @ (s.Q @ s.Gamma_w.T)
     dGQG = dGQG + dGQG.transpose(0, 2, 1)
     dPhi, dH, dGQG = _stack(jp["Phi"][:pc]), _stack(jp["H"][:pc]), _stack(dGQG)
     dGu, dD = _stack(jp["Gamma_u"]), _stack(jp["D"])
-    hpairs = np.argwhere(np.any(dH != 0.0, axis=2)).astype(np.int64)
-    dpairs = np.argwhere(np.any(dD != 0.0, axis=2)).astype(np.int64)
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
     dX = np.ascontiguousarray(np.asarray(dX0, dtype=float)[:, order])
@@ -1088,8 +1150,6 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
     w2 = m * (m + 1) // 2
     mats = [np.array(getattr(s, k), dtype=float, order="C")
             for k in ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")]
-    for d_ in mats + [dPhi, dH, dGQG, dGu, dD]:
-        _flush(d_)
     buf = _Buffers()
     g = np.zeros(p)
     M = np.zeros((p, p)) if want_info else None
@@ -1101,8 +1161,8 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
             de = buf("de", (m, B, p))
             eps = buf("eps", (m, B, p)) if store else np.zeros((0, 0, 0))
             A = buf("A", (B * w2, pc)) if store else np.zeros((0, 0))
-            if not tv_sensitivities(*mats, dPhi, dGu, dH, dD, dGQG, hpairs, dpairs, mask,
-                                    u, z, k0, k1, x, P, dX, dP, exact, store, de, eps, A, g):
+            if not tv_sensitivities(*mats, dPhi, dGu, dH, dD, dGQG, mask, u, z, k0, k1,
+                                    x, P, dX, dP, exact, store, de, eps, A, g):
                 raise FilterError("innovation covariance not positive definite")
             if store:
                 E = eps.reshape(m * B, p)
