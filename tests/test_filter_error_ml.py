@@ -110,13 +110,17 @@ def test_steady_state_reproduces_scalar_closed_forms():
     assert ss.P[0, 0] == pytest.approx(A * A * P + Q_, rel=1e-12)
 
 
-def test_sensitivity_filters_reproduce_scalar_recursions_22_23():
-    """Eqs. 21–23 with the indexing derived from docs/methods.md §3 (ν(i) = z(i) − h x̄(i)):
+@pytest.mark.parametrize("kron", [True, False], ids=["one-factorization", "per-parameter"])
+def test_sensitivity_filters_reproduce_scalar_recursions_22_23(kron, monkeypatch):
+    """Eqs. 21–23 with the indexing derived from docs/methods.md §3 (ν(i) = z(i) − h x̄(i)),
+    ∂P by either Lyapunov solver (all p at once, or one scipy solve per parameter):
 
         x̄(i+1)  = a_f x̄(i) + u(i) + aK z(i),                 a_f = a(1 − hK)
         x̄_a(i+1) = a_f x̄_a(i) + ∂a_f/∂a x̄(i) + (K + a∂K/∂a) z(i),   ∇_aν = −h x̄_a
         x̄_h(i+1) = a_f x̄_h(i) + ∂a_f/∂h x̄(i) + a∂K/∂h z(i),         ∇_hν = −x̄ − h x̄_h
     """
+    if not kron:
+        monkeypatch.setattr(flt, "KRON_STATES", 0)
     rng = np.random.default_rng(3)
     N = 40
     u = square_wave(N)
