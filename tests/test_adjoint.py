@@ -5,11 +5,11 @@ idbench.smoother.kalman (exact, time varying); central differences of those cost
 respect to every entry of Φ, Γu, Γw, H, D, Q, R, x̄_0 (and P_0); filter-error-ml's
 sensitivity-filter gradient through a Model with expression parameters.
 """
-import sys
 
 import numpy as np
 import pytest
 
+from idbench import filter_ml
 from idbench import filtering as flt
 from idbench.adjoint import dataset_gradient, steady_cost_gradient, tv_cost_gradient
 from idbench.data import Dataset, make_maneuver
@@ -19,7 +19,6 @@ from idbench.problem import Problem
 from idbench.smoother import kalman
 
 ML = get_method("filter-error-ml")
-ML_MODULE = sys.modules[type(ML).__module__]
 MATS = ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")
 SYMMETRIC = ("Q", "R", "P0")
 
@@ -127,9 +126,8 @@ def test_steady_value_is_filter_pass_cost():
     model = model_from_dict(doc("discrete"))
     data = two_maneuvers(model)
     problem = Problem(model, data)
-    st = ML_MODULE.settings(ML.parse_options({"steady_state": "true"}))
-    setup_cls = vars(ML_MODULE).get("Setup") or vars(ML_MODULE)["_Setup"]
-    nom = ML_MODULE.filter_pass(problem, setup_cls(problem, st), THETA)
+    st = filter_ml.settings(ML.parse_options({"steady_state": "true"}))
+    nom = filter_ml.filter_pass(problem, filter_ml.Setup(problem, st), THETA)
     system = model.system(THETA)
     J = sum(a * steady_cost_gradient(system, man, model.x0)[0]
             for man, a in zip(data.maneuvers, data.weights))

@@ -75,7 +75,10 @@ def test_p_scaling_smoothing_flat_ml_grows():
         jobs[("ml", p)] = (ml, Problem(model, data), model.theta0, ml.parse_options(ML_STEADY))
     t = {k: v[0] for k, v in time_evaluations(jobs, repeats=3).items()}
     assert t[("si", 58)] < 2.0 * t[("si", 2)], t
-    assert t[("ml", 58)] > 10.0 * t[("ml", 2)], t
+    # ML: p + 1 sensitivity filters, stacked (BLAS 3): 22× the flops at p = 58 as at p = 2
+    # (perf.flops), 4× the time measured here as the per-sample overhead dominates p = 2
+    assert t[("ml", 58)] > 2.5 * t[("ml", 2)], t
+    assert t[("ml", 58)] / t[("ml", 2)] > 1.5 * t[("si", 58)] / t[("si", 2)], t
 
 
 def test_bench_quick_writes_contract_files(tmp_path):
