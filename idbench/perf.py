@@ -54,8 +54,10 @@ SCALING_COLUMNS = ["study", "method", "n", "p", "N", "seconds", "q25_s", "q75_s"
 IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
                    "filter-error-ml-exact", "filter-error-ml-adjoint",
                    "filter-error-ml-adjoint-exact",
-                   "smoothing-ml-steady", "smoothing-ml", "augmented-smoother",
+                   "smoothing-ml-steady", "smoothing-ml", "smoothing-ml-steady-p2",
+                   "smoothing-ml-steady-noise", "augmented-smoother",
                    "statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
+P_STUDY = ("smoothing-ml-steady-p2", "smoothing-ml-steady-noise")   # BO-105 only
 JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
 JAX_MEMORY_LIMIT = 4e9     # B: a JAX row whose XLA buffers would exceed this is extrapolated
 SIZES = (1000, 10000, 100000, 1000000)
@@ -66,11 +68,12 @@ WARMUP_N = 200
 PEAK_N, PEAK_N_QUICK = 2000, 1200   # DGEMM size of the peak measurement
 
 
-def bo105_model(p=None, variant="x0-fixed"):
-    """The BO-105 identification model; with ``p`` only the first p parameters stay free
-    (the others fixed at their start values)."""
+def bo105_model(p=None, variant=None):
+    """The BO-105 identification model (of ``variant``, e.g. "noise-estimated": 58 + 11
+    noise variances); with ``p`` only the first p parameters stay free (the others fixed
+    at their start values)."""
     sc = find_scenario(BO105)
-    doc = sc.doc
+    doc = sc.settings(variant) if variant else sc.doc
     if p is not None and p < len(doc["parameters"]):
         doc = fix_parameters(doc, list(doc["parameters"])[:p])
     return sc, model_from_dict({k: v for k, v in doc.items()
@@ -255,7 +258,11 @@ def _workloads():
     """(label, model, record(N)) for the two models of the study."""
     _, bo = bo105_model(58)
     scalar = find_scenario(SCALAR).model("correct-q")
-    return [("bo105", bo, long_record), ("scalar", scalar, scalar_record)]
+    # smoothing-ml's cost does not grow with p: the same record with 2 and with 58 + 11
+    # parameters (the noise-estimated variant's measurement-noise variances)
+    p_study = dict(zip(P_STUDY, (bo105_model(2)[1],
+                                 bo105_model(variant="noise-estimated")[1])))
+    return [("bo105", bo, long_record, p_study), ("scalar", scalar, scalar_record, {})]
 
 
 def _dims(model):
@@ -294,16 +301,17 @@ def _filterpy_call(model, man):
     return lambda: filterpy_filter_smoother(s, man, model.x0, P0, jitter)
 
 
-def _calls(model, man):
-    """{implementation: zero-argument callable} for one record."""
+def _calls(model, man, others=None):
+    """{implementation: zero-argument callable} for one record; ``others``
+    {implementation: model}: smoothing-ml steady on other models of the same record."""
     data = Dataset.of([man])
     si, ml, aug = (get_method(k) for k in ("smoothing-id", "filter-error-ml",
                                            "augmented-smoother"))
     theta = model.theta0
 
-    def method_call(method, opts):
-        problem, opts = Problem(model, data), method.parse_options(opts)
-        return lambda: method.evaluate(problem, theta, opts)
+    def method_call(method, opts, mdl=model):
+        problem, opts = Problem(mdl, data), method.parse_options(opts)
+        return lambda: method.evaluate(problem, mdl.theta0, opts)
     calls = {"smoothing-id": method_call(si, {"steady_state": "false"}),
              "smoothing-id-steady": method_call(si, {"steady_state": "true"}),
              "filter-error-ml": method_call(ml, {"steady_state": "true",
@@ -321,6 +329,8 @@ def _calls(model, man):
              "smoothing-ml": method_call(get_method("smoothing-ml"),
                                          {"steady_state": "false"}),
              "augmented-smoother": method_call(aug, {})}
+    for impl, mdl in (others or {}).items():
+        calls[impl] = method_call(get_method("smoothing-ml"), {"steady_state": "true"}, mdl)
     try:
         sm = get_method("statsmodels-ml")
         mod = sm.models(Problem(model, data))[0]
@@ -460,9 +470,9 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
     total = 1.5 if quick else 4.0                    # s, per implementation and size
     R = 3 if quick else 5
     rows = []
-    for label, model, record in _workloads():
+    for label, model, record, others in _workloads():
         d = _dims(model)
-        warm = _calls(model, record(WARMUP_N))
+        warm = _calls(model, record(WARMUP_N), others)
         pred = {}
         with timing.one_thread():
             timing.warm_up({k: (f, ()) for k, f in warm.items()})
@@ -474,7 +484,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
         last = {}
         for N in sizes:
             man = record(N)
-            calls = _calls(model, man)
+            calls = _calls(model, man, others)
             jax_info = {}
             if use_jax:
                 peer_calls, jax_info = _jax_calls(model, man, calls, {
@@ -503,7 +513,8 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
                     N0, t0 = last.get(k, (WARMUP_N, pred[k] * WARMUP_N))
                     med, q25, q75 = t0 * N / N0, math.nan, math.nan
                     extrap, reps = True, 0
-                rows.append([k, d["n"], d["m"], d["nu"], d["p"], N, med, math.nan, f,
+                rows.append([k, d["n"], d["m"], d["nu"],
+                             others[k].p if k in others else d["p"], N, med, math.nan, f,
                              f / (med * peak), extrap, f / peak, q25, q75, reps, math.nan,
                              label, *jax_info.get(k, (math.nan, math.nan))])
             del man, calls
@@ -673,6 +684,21 @@ def summary(rows, peak, peak_n=PEAK_N):
             lines.append(f"| {what} | {x:.2f}× | ≤ {limit}× | {fmt(x <= limit)} |")
             if x > limit:
                 notes.append(f"- {what}: {x:.2f}× is over the {limit}× goal.")
+    sml, p2, noise = (get(k) for k in ("smoothing-ml-steady", "smoothing-ml-steady-p2",
+                                        "smoothing-ml-steady-noise"))
+    if noise and si:
+        x = noise[6] / si[6]
+        lines.append(f"| smoothing-ml, steady, p = {noise[4]} (58 + 11 noise variances) / "
+                     f"steady smoothing pass | {x:.2f}× | ≤ 1.5× | {fmt(x <= 1.5)} |")
+        if x > 1.5:
+            notes.append(f"- smoothing-ml with noise parameters: {x:.2f}× is over 1.5×.")
+    for r in (sml, noise):
+        if r and p2:     # independent of p: the same record with 2 free parameters
+            x = r[6] / p2[6]
+            lines.append(f"| smoothing-ml, steady, p = {r[4]} / p = {p2[4]} | {x:.2f}× | "
+                         f"≤ 1.2× | {fmt(x <= 1.2)} |")
+            if x > 1.2:
+                notes.append(f"- smoothing-ml p = {r[4]} vs {p2[4]}: {x:.2f}× is over 1.2×.")
     ml, adj = get("filter-error-ml"), get("filter-error-ml-adjoint")
     if ml and adj:
         lines.append(f"| sensitivity ML / adjoint ML (the paper's baseline vs ML at its best) | "

@@ -128,7 +128,10 @@ def test_bench_perf_quick_writes_all_columns(tmp_path, monkeypatch):
         assert {"flops", "fraction_of_peak", "extrapolated"} <= set(reader.fieldnames)
         rows = list(reader)
     got = {(r["implementation"], r["n"]) for r in rows}
-    assert got == {(i, n) for i in perf.IMPLEMENTATIONS for n in ("1", "12")}
+    assert got == {(i, n) for i in perf.IMPLEMENTATIONS for n in ("1", "12")
+                   if n == "12" or i not in perf.P_STUDY}
+    # smoothing-ml's p study: the same BO-105 record with 2 and with 58 + 11 parameters
+    assert {r["p"] for r in rows if r["implementation"] in perf.P_STUDY} == {"2", "69"}
     for r in rows:
         assert float(r["seconds"]) > 0
         if r["flops"]:          # the adjoint and likelihood rows have no flop model
