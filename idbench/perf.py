@@ -672,33 +672,29 @@ def summary(rows, peak, peak_n=PEAK_N):
     if ex:
         lines.append(f"| smoothing-id exact (time-varying) for reference | {ex[6]:.3f} s, "
                      f"{100 * ex[9]:.1f} % of peak | — | — |")
+    p2 = get("smoothing-ml-steady-p2")        # the same record with 2 free parameters
+    pn = {k: (get(k)[4] if get(k) else "?") for k in ("smoothing-ml-steady",
+                                                      "smoothing-ml-steady-noise")}
+    p_2 = p2[4] if p2 else 2
     for impl, base, limit, what in (   # maximum likelihood at its best beside the smoother
             ("filter-error-ml-adjoint", si, 2.5, "adjoint ML, steady / steady smoothing pass"),
             ("filter-error-ml-adjoint-exact", ex, 2.0,
              "adjoint ML, exact / exact smoothing pass"),
             ("smoothing-ml-steady", si, 1.5, "smoothing-ml, steady / steady smoothing pass"),
-            ("smoothing-ml", ex, 2.0, "smoothing-ml, exact / exact smoothing pass")):
+            ("smoothing-ml", ex, 2.0, "smoothing-ml, exact / exact smoothing pass"),
+            ("smoothing-ml-steady-noise", si, 1.5,
+             f"smoothing-ml, steady, p = {pn['smoothing-ml-steady-noise']} (58 + 11 noise "
+             "variances) / steady smoothing pass"),
+            ("smoothing-ml-steady", p2, 1.2,     # independent of p
+             f"smoothing-ml, steady, p = {pn['smoothing-ml-steady']} / p = {p_2}"),
+            ("smoothing-ml-steady-noise", p2, 1.2,
+             f"smoothing-ml, steady, p = {pn['smoothing-ml-steady-noise']} / p = {p_2}")):
         r = get(impl)
         if r and base:
             x = r[6] / base[6]
             lines.append(f"| {what} | {x:.2f}× | ≤ {limit}× | {fmt(x <= limit)} |")
             if x > limit:
                 notes.append(f"- {what}: {x:.2f}× is over the {limit}× goal.")
-    sml, p2, noise = (get(k) for k in ("smoothing-ml-steady", "smoothing-ml-steady-p2",
-                                        "smoothing-ml-steady-noise"))
-    if noise and si:
-        x = noise[6] / si[6]
-        lines.append(f"| smoothing-ml, steady, p = {noise[4]} (58 + 11 noise variances) / "
-                     f"steady smoothing pass | {x:.2f}× | ≤ 1.5× | {fmt(x <= 1.5)} |")
-        if x > 1.5:
-            notes.append(f"- smoothing-ml with noise parameters: {x:.2f}× is over 1.5×.")
-    for r in (sml, noise):
-        if r and p2:     # independent of p: the same record with 2 free parameters
-            x = r[6] / p2[6]
-            lines.append(f"| smoothing-ml, steady, p = {r[4]} / p = {p2[4]} | {x:.2f}× | "
-                         f"≤ 1.2× | {fmt(x <= 1.2)} |")
-            if x > 1.2:
-                notes.append(f"- smoothing-ml p = {r[4]} vs {p2[4]}: {x:.2f}× is over 1.2×.")
     ml, adj = get("filter-error-ml"), get("filter-error-ml-adjoint")
     if ml and adj:
         lines.append(f"| sensitivity ML / adjoint ML (the paper's baseline vs ML at its best) | "
