@@ -118,9 +118,10 @@ def _small_study(monkeypatch):
     three idbench rows the JAX rows are checked against."""
     keep = set(jax_peer.REFERENCE.values())
     calls = perf._calls
-    monkeypatch.setattr(perf, "_workloads", lambda: [("bo105", small_model(), small_record)])
-    monkeypatch.setattr(perf, "_calls", lambda model, man: {
-        k: f for k, f in calls(model, man).items() if k in keep})
+    monkeypatch.setattr(perf, "_workloads",
+                        lambda: [("bo105", small_model(), small_record, {})])
+    monkeypatch.setattr(perf, "_calls", lambda model, man, others=None: {
+        k: f for k, f in calls(model, man, others).items() if k in keep})
     rows, peak = perf.perf_rows(sizes=(N,), memory_sizes=(), quick=True, peak=1e10,
                                 progress=False)
     return rows, perf.summary(rows, peak)
