@@ -1,4 +1,4 @@
-"""EM with noise parameters (idbench/methods/em.py, idbench/em_noise.py; docs/methods.md §12):
+"""EM with noise parameters (idbench/methods/em.py, idbench/em_steps.py; docs/methods.md §12):
 Q and R estimated by an ECM step in closed form.
 
 References are independent of the code under test: smoothing-ml (another implementation of

@@ -14,6 +14,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.optimize import least_squares, minimize
 
+from idbench import em_steps
 from idbench.data import Dataset, make_maneuver
 from idbench.errors import InputError
 from idbench.method import get_method
@@ -180,7 +181,7 @@ def test_em_smoothed_covariances_equal_the_dense_posterior(known):
     man = data.maneuvers[0]
     s = model.system(np.array(list(EM_TRUE.values())))
     P0 = np.zeros((2, 2)) if known else model.P0
-    Ps, Plag = _module("em").smoothed_covariances(s, man, P0)
+    Ps, Plag = em_steps.smoothed_covariances(s, man, P0)
     Ps_ref, Plag_ref = dense_posterior_cov(s, man.u, nan_z(man), model.x0, P0)
     np.testing.assert_allclose(Ps, Ps_ref, rtol=1e-9, atol=1e-13)
     np.testing.assert_allclose(Plag, Plag_ref, rtol=1e-9, atol=1e-13)

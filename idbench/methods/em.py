@@ -2,7 +2,7 @@
 covariances Q, R: docs/methods.md §12.
 
 Discrete time, [Φ Γu](θ) = F_0 + Σθ_iF_i, [H D](θ) = G_0 + Σθ_iG_i, ξ_k = [x_k; u_k]; Q and R
-split into blocks with a closed-form M-step (idbench.em_noise). The cost (:class:`EMObjective`)
+split into blocks with a closed-form M-step (idbench.em_steps). The cost (:class:`EMObjective`)
 is the exact NLL of the shared Kalman filter (idbench.smoother.kalman), up to ½M ln 2π; its
 gradient comes from the E-step by Fisher's identity (Louis 1982): Mθ' − b for Φ, Γu, H, D,
 with (M, b) the quadratic form of the expected complete-data NLL, and ⟨∂E/∂Q, ∂Q/∂θ_i⟩ +
@@ -26,34 +26,18 @@ import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
                             build_result, judge, stop_message)
-from idbench.em_noise import (Moments, block_step, covariance_gradient, noise_model,
-                              process_weight, second_moment)
+from idbench.em_steps import (Moments, add_block, block_step, covariance_gradient, m_step,
+                              noise_model, process_weight, remaining_decrease,
+                              second_moment, smoothed_covariances)
 from idbench.errors import InputError
 from idbench.expr import affine_form
-from idbench.linalg import spd_solve, sym
+from idbench.linalg import sym
 from idbench.method import Method
-from idbench.optimize import converged_by, hessian_by_differences, max_step
+from idbench.optimize import converged_by, hessian_by_differences
 from idbench.result import Iteration
 
 FAILURES = (ObjectiveError,) + NUMERICAL_FAILURES
 CRB_METHOD = "observed information: Hessian by central differences of the exact gradient"
-
-
-def smoothed_covariances(system, maneuver, P0):
-    """(Cov(x_k|Z) (N, n, n), Cov(x_{k+1}, x_k|Z) (N−1, n, n)) by the RTS pass
-    idbench.kernels.rts_covariances."""
-    from idbench.kernels import rts_covariances
-    ok, Ps, Plag = rts_covariances(system.Phi, system.Gamma_w, system.H, system.Q, system.R,
-                                   maneuver.mask, np.asarray(P0, float))
-    if not ok:
-        raise np.linalg.LinAlgError("covariance not positive definite in the RTS pass")
-    return Ps, Plag
-
-
-def _add_block(M, b, F, W, S, C, F0):
-    """M, b += one block of the expected complete-data NLL (:meth:`EMObjective.e_step`)."""
-    M += np.einsum("iab,jad,db->ij", F, np.einsum("ac,jcd->jad", W, F), S)
-    b += np.einsum("iab,ab->i", F, W @ (C - F0 @ S))
 
 
 class EMObjective(Objective):
@@ -169,12 +153,12 @@ class EMObjective(Objective):
         pr, s = self.problem, self.model.system(theta)
         M, b = np.diag(pr.prior_weight).astype(float), pr.prior_weight * pr.prior_mean
         W = self.W if self.W is not None else process_weight(s.Gamma_w, s.Q)[0]
-        _add_block(M, b, self.F, W, mom.S, mom.C, self.F0)
+        add_block(M, b, self.F, W, mom.S, mom.C, self.F0)
         pats = list(mom.patterns.values())
         Rts = pattern_matrices(np.zeros((s.R.shape[0], 1)), s.R,
                                np.array([p_[0] for p_ in pats]))[2]
         for (_, _, Sp, Cz, _), Rt in zip(pats, Rts):
-            _add_block(M, b, self.G, Rt, Sp, Cz, self.G0)
+            add_block(M, b, self.G, Rt, Sp, Cz, self.G0)
         M = 0.5 * (M + M.T)
         if not (np.all(np.isfinite(M)) and np.all(np.isfinite(b))):
             raise ObjectiveError("E-step not finite")
@@ -191,7 +175,7 @@ class EMObjective(Objective):
 
     def noise_gradient(self, theta, mom):
         """The noise parameters' part of ∇J by Fisher's identity: ⟨∂E/∂Q, ∂Q/∂θ_i⟩ +
-        ⟨∂E/∂R, ∂R/∂θ_i⟩ (:func:`idbench.em_noise.covariance_gradient`), 0 without them."""
+        ⟨∂E/∂R, ∂R/∂θ_i⟩ (:func:`idbench.em_steps.covariance_gradient`), 0 without them."""
         if not self.blocks:
             return np.zeros(self.p)
         s, (Qs, Rs) = self.model.system(theta), self.noise_statistics(theta, mom)
@@ -201,7 +185,7 @@ class EMObjective(Objective):
     def ecm_step(self, point, lo, hi):
         """One ECM step (Meng & Rubin 1993) from the E-step at ``point``: θ of Φ, Γu, H, D by
         :func:`m_step` (Q, R held), then Q and R in closed form given it
-        (:func:`idbench.em_noise.block_step`)."""
+        (:func:`idbench.em_steps.block_step`)."""
         x, dyn = point.x.copy(), ~self.noise
         M, b = point.data["M"], point.data["b"]
         if dyn.any():
@@ -218,49 +202,20 @@ class EMObjective(Objective):
         return x
 
     def observed_information(self, theta):
-        """I_obs by central differences of the exact gradient (2p E-steps), a noise
-        parameter's step relative to the size of its block."""
-        scale = np.ones(self.p)
-        for bl in self.blocks:
-            scale[np.unique(bl.par)] = min(1.0, float(np.max(np.abs(theta[bl.par]))))
-
-        def gradient(phi):
-            th = phi * scale
+        """I_obs by central differences of the exact gradient (2p E-steps; steps relative
+        to each parameter, as idbench.optimize.hessian_by_differences takes them)."""
+        def gradient(th):
             try:
                 mom = self.e_step(th, kind="_hessian")
                 M, b = self.quadratic(th, mom)
-                return (M @ th - b + self.noise_gradient(th, mom)) * scale
+                return M @ th - b + self.noise_gradient(th, mom)
             except FAILURES:
                 return np.full(self.p, np.nan)
-        return hessian_by_differences(gradient, theta / scale) / np.outer(scale, scale)
+        return hessian_by_differences(gradient, theta)
 
     def initial_states(self, point):
         """x̂_0 of every maneuver, kept with the answer by :meth:`ExpectationMaximization.fit`."""
         return point.data.get("x0", ())
-
-
-def m_step(M, b, theta, lo, hi):
-    """θ_new = M⁻¹b (Cholesky); active bounds held, the step cut at the first bound."""
-    fixed = np.zeros(theta.size, dtype=bool)
-    for _ in range(theta.size + 1):
-        free, target = ~fixed, theta.copy()
-        if free.any():
-            target[free] = spd_solve(M[np.ix_(free, free)],
-                                     b[free] - M[np.ix_(free, fixed)] @ theta[fixed])
-        out = free & (((theta <= lo) & (target < theta)) | ((theta >= hi) & (target > theta)))
-        if not out.any():
-            break
-        fixed |= out
-    d = target - theta
-    return np.clip(theta + min(1.0, max_step(theta, d, lo, hi)) * d, lo, hi)
-
-
-def remaining_decrease(previous, last):
-    """Aitken: last·ρ/(1−ρ) at the rate ρ = last/previous; ∞ unless ρ < 1, 0 once J is flat."""
-    if last <= 0.0:
-        return 0.0
-    rho = last / previous if math.isfinite(previous) and previous > 0.0 else math.inf
-    return last * rho / (1.0 - rho) if rho < 1.0 else math.inf
 
 
 class ExpectationMaximization(Method):

@@ -23,10 +23,12 @@ Gradient (``gradient``):
   the shared quasi-Newton from H_0 = the inverse eq. 14 information at the start, which
   also judges the answer and gives the CRB (p sensitivity passes each time, counted as
   ``*_hessian``). ML at its best.
-* ``sensitivity`` (the paper's §III, MMLE3): one pass per parameter and maneuver
-  (``sensitivity``: analytic for the steady filter by default — the sensitivity filter,
-  ∂P from a discrete Lyapunov equation; the exact derivative of the Riccati recursion for
-  the time-varying one — or perturbation, one filter run at θ + δe_i per parameter,
+* ``sensitivity`` (the paper's §III, MMLE3): one pass per parameter and maneuver — the
+  analytic ones run together as one stacked recursion, n × p sensitivity states (BLAS 3,
+  idbench/filtering.py) — (``sensitivity``: analytic for the steady filter by default — the
+  sensitivity filter, ∂P from a discrete Lyapunov equation; the exact derivative of the
+  Riccati recursion for the time-varying one — or perturbation, one filter run at θ + δe_i
+  per parameter,
   forward differences, δ = 1e-7·max(1, |θ_i|)), Gauss–Newton with the eq. 14 information.
 
 With known Q, R (``innovation_covariance=riccati``) the gradient is exact:
@@ -51,9 +53,10 @@ Pass counting: ``filter`` += 1 per maneuver per filter pass (also trial points o
 control, which need no sensitivities), ``sensitivity`` += 1 per parameter per maneuver.
 One gradient costs (p + 1) passes per maneuver, p counting that maneuver's n initial-state
 parameters when estimated. The information matrix is accumulated over time chunks so that
-its memory stays bounded (CHUNK_DOUBLES) on long records; each parameter still makes one
-pass. ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when estimated, its passes still
-made) or the full vector [θ; x_0 per maneuver], and returns the gradient of the same length.
+its memory stays bounded (CHUNK_DOUBLES) on long records; the stacked recursion counts
+as p passes (the flops of p). ``evaluate(θ)`` takes the model's θ (x_0 at x̄_0 when
+estimated, its passes still made) or the full vector [θ; x_0 per maneuver], and returns the
+gradient of the same length.
 """
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""EM's E-step sums and its M-step for the noise covariances (docs/methods.md §12): Q and R
-in closed form from the smoothed second moments, the structures that have one, and their
-part of the gradient by Fisher's identity (idbench.methods.em uses them).
+"""EM's steps (docs/methods.md §12; idbench.methods.em uses them): the smoothed covariances
+and E-step sums, the exact M-step for θ (:func:`m_step`), and the M-step for the noise
+covariances — Q and R in closed form from the smoothed second moments, the structures that
+have one, and their part of the gradient by Fisher's identity.
 
 A covariance (Q or R) splits into blocks: channels i, j are in one block when the entry
 (i, j) is not zero or they share a parameter. Each block is fixed (numbers), or
@@ -21,13 +22,15 @@ inside a free block, a non-affine entry) is refused by :func:`noise_blocks`.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import InputError
 from .expr import affine_form
-from .linalg import spd_solve, sym
+from .linalg import positive_definite, spd_solve, sym
+from .optimize import max_step
 
 SUPPORTED = ("EM's closed-form M-step needs every block of the covariance to be one parameter "
              "times fixed numbers (e.g. diag = [\"r1\", \"r2\"] or [[\"q\", 0], [0, \"2*q\"]]) or "
@@ -217,11 +220,7 @@ def block_step(bl, theta, stats, lo, hi):
     new = theta.copy()
     new[bl.par] = bl.sign * num / den if bl.kind == "scale" else sym(E / den) / bl.C
     new = np.clip(new, lo, hi)
-    try:
-        np.linalg.cholesky(bl.matrix(new))
-    except np.linalg.LinAlgError:
-        return theta
-    return new
+    return new if positive_definite(bl.matrix(new)) else theta
 
 
 def covariance_gradient(B, stats):
@@ -235,3 +234,46 @@ def covariance_gradient(B, stats):
         X = spd_solve(Bs, count * Bs - Ep[np.ix_(s, s)])
         G[np.ix_(s, s)] += 0.5 * sym(spd_solve(Bs, X.T))
     return G
+
+
+# -- the E-step's smoothed covariances and sums, the M-step for θ ----------------------
+
+def smoothed_covariances(system, maneuver, P0):
+    """(Cov(x_k|Z) (N, n, n), Cov(x_{k+1}, x_k|Z) (N−1, n, n)) by the RTS pass
+    idbench.kernels.rts_covariances."""
+    from idbench.kernels import rts_covariances
+    ok, Ps, Plag = rts_covariances(system.Phi, system.Gamma_w, system.H, system.Q, system.R,
+                                   maneuver.mask, np.asarray(P0, float))
+    if not ok:
+        raise np.linalg.LinAlgError("covariance not positive definite in the RTS pass")
+    return Ps, Plag
+
+
+def add_block(M, b, F, W, S, C, F0):
+    """M, b += one block of the expected complete-data NLL (:meth:`EMObjective.e_step`)."""
+    M += np.einsum("iab,jad,db->ij", F, np.einsum("ac,jcd->jad", W, F), S)
+    b += np.einsum("iab,ab->i", F, W @ (C - F0 @ S))
+
+
+def m_step(M, b, theta, lo, hi):
+    """θ_new = M⁻¹b (Cholesky); active bounds held, the step cut at the first bound."""
+    fixed = np.zeros(theta.size, dtype=bool)
+    for _ in range(theta.size + 1):
+        free, target = ~fixed, theta.copy()
+        if free.any():
+            target[free] = spd_solve(M[np.ix_(free, free)],
+                                     b[free] - M[np.ix_(free, fixed)] @ theta[fixed])
+        out = free & (((theta <= lo) & (target < theta)) | ((theta >= hi) & (target > theta)))
+        if not out.any():
+            break
+        fixed |= out
+    d = target - theta
+    return np.clip(theta + min(1.0, max_step(theta, d, lo, hi)) * d, lo, hi)
+
+
+def remaining_decrease(previous, last):
+    """Aitken: last·ρ/(1−ρ) at the rate ρ = last/previous; ∞ unless ρ < 1, 0 once J is flat."""
+    if last <= 0.0:
+        return 0.0
+    rho = last / previous if math.isfinite(previous) and previous > 0.0 else math.inf
+    return last * rho / (1.0 - rho) if rho < 1.0 else math.inf
