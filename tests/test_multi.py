@@ -2,8 +2,9 @@
 no extra parameters, and a reduced BO-105 identification that converges in CI time."""
 import numpy as np
 
-from idbench import tangent
 from idbench.method import get_method
+from idbench.methods.smoothing_id import cost_and_gradient
+from idbench.optimize import hessian_by_differences
 from idbench.model import model_from_dict
 from idbench.problem import Problem
 from idbench.simulate import Scenario, find_scenario, fix_parameters
@@ -21,8 +22,11 @@ def test_smoother_recovers_each_maneuvers_initial_state_without_parameters():
     assert r_si.estimates.size == 2  # θ only: the x0 come with the smoothing pass
     # Newton (the default): per maneuver one smoothing pass and one tangent pass, and a
     # second pair for the Gauss–Newton matrix where the start's Hessian is indefinite
-    start = tangent.problem_hessian(Problem(model, data), model.theta0)
-    pairs = 1 if np.linalg.eigvalsh(start.hessian).min() > 0 else 2
+    # (definiteness from central differences of the envelope gradient, not the tangent pass)
+    problem = Problem(model, data)
+    start = hessian_by_differences(lambda th: cost_and_gradient(problem, th)[1],
+                                   np.asarray(model.theta0, float))
+    pairs = 1 if np.linalg.eigvalsh(start).min() > 0 else 2
     assert r_si.gradient_passes == 3 * 2 * pairs and r_ml.gradient_passes == 3 * (2 + 1 + 1)
     truth = [3.0, -2.0, 1.0]
     x0_si = np.array(r_si.initial_states).ravel()
