@@ -308,32 +308,36 @@ class _Gains:
 
 
 def hessian(system, jacobians, maneuver, x0bar, P0inv, x0_known=False, steady=False,
-            second=None, gauss_newton=True, tangents=False):
+            second=None, gauss_newton=True, tangents=False, exact=True):
     """J*, ∇θJ*, the exact Hessian ∇²J* and the Gauss–Newton matrix of one maneuver.
 
     ``jacobians``: the dict of ``model.system(θ, jacobians=True)`` (∂X/∂θ, (p, rows, cols)
     for X = Phi, Gamma_u, Gamma_w, H, D). ``second``: optional callable G ↦ (p, p) adding
     Σ_X ⟨G_X, ∂²X/∂θ_i∂θ_j⟩ (:func:`second_term`; None: matrices affine in θ).
-    ``gauss_newton`` False skips the Gauss–Newton matrix (half the columns; None in the
-    result). ``tangents``: also return ∂x̂/∂θ and ∂ŵ/∂θ (one forward sweep more). x̄_0,
-    P_0⁻¹ (None: diffuse), ``x0_known`` and ``steady`` as :func:`idbench.smoother.smooth`;
-    no prior on θ here (:func:`dataset_hessian` adds it). Cost: one
-    smoother pass, one Riccati recursion and one backward sweep with p (2p) columns
-    (docs/methods.md §9). Returns a :class:`Curvature`.
+    ``gauss_newton`` False skips the Gauss–Newton matrix, ``exact`` False the exact Hessian
+    (half the columns each; None in the result). ``tangents`` (with ``exact``): also return
+    ∂x̂/∂θ and ∂ŵ/∂θ (one forward sweep more). x̄_0, P_0⁻¹ (None: diffuse), ``x0_known``
+    and ``steady`` as :func:`idbench.smoother.smooth`; no prior on θ here
+    (:func:`dataset_hessian` adds it). Cost: one smoother pass, one Riccati recursion and
+    one backward sweep with p (2p) columns (docs/methods.md §9). Returns a
+    :class:`Curvature`.
     """
     sm = smooth(system, maneuver, x0bar, P0inv, steady=steady, x0_known=x0_known)
     G = gradient_matrices(sm, maneuver.u)
     jac = {k: np.asarray(jacobians[k], dtype=float) for k in MATS}
     grad = _pull(jac, G)
+    if tangents and not exact:
+        raise ValueError("the tangents come with the exact columns")
     Hs, GN, dx, dw = _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady,
-                            gauss_newton, tangents)
-    if second is not None:
+                            gauss_newton, tangents, exact)
+    if second is not None and exact:
         S2 = second(G)
         Hs = Hs + 0.5 * (S2 + S2.T)
     return Curvature(float(sm.cost), grad, Hs, GN, G, dx, dw, (sm.x[0].copy(),))
 
 
-def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tangents):
+def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tangents,
+           exact=True):
     """The tangent problems' backward sweep and the value of the second variation
     (module docstring): H = Π_0 − Y_0(S_0 + P_0⁻¹)⁻¹Y_0ᵀ, accumulated as
 
@@ -349,7 +353,8 @@ def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tan
     u = maneuver.u
     N, n, q, m, nu = u.shape[0], Phi.shape[0], Gw.shape[1], H.shape[0], u.shape[1]
     p = jac["Phi"].shape[0]
-    groups = 2 if gauss_newton else 1      # columns [exact | Gauss–Newton]
+    kinds = ("exact",) * exact + ("gauss-newton",) * bool(gauss_newton)   # column groups
+    groups = len(kinds)
     P = groups * p
     nz = n + nu + q
     pat, masks = maneuver.patterns
@@ -430,11 +435,14 @@ def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tan
         B2, b2 = B.reshape(c, P * n), badd.reshape(c, P * q)
         if k1 < N and np.all(ts == ts[0]) and np.all(ps == ps[0]):
             JBf, JBa, J0f, J0a, JER, _, Gzz = frozen_maps(ts[0], ps[0])
-            np.matmul(ZLR[k0:k1], JBf, out=B2[:, :p * n])
-            np.matmul(ZL1[k0:k1], J0f, out=b2[:, :p * q])
-            if groups == 2:
-                np.matmul(Z[k0:k1], JBa, out=B2[:, p * n:])
-                np.matmul(Z[k0:k1], J0a, out=b2[:, p * q:])
+            for g, kind in enumerate(kinds):
+                bc, wc = slice(g * p * n, (g + 1) * p * n), slice(g * p * q, (g + 1) * p * q)
+                if kind == "exact":
+                    np.matmul(ZLR[k0:k1], JBf, out=B2[:, bc])
+                    np.matmul(ZL1[k0:k1], J0f, out=b2[:, wc])
+                else:
+                    np.matmul(Z[k0:k1], JBa, out=B2[:, bc])
+                    np.matmul(Z[k0:k1], J0a, out=b2[:, wc])
             Gzz += Z[k0:k1].T @ Z[k0:k1]
             if many:
                 AxER += XU[k0:k1].T @ (XU[k0:k1] @ JER)
@@ -442,12 +450,15 @@ def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tan
             Fr, Er, Lx, Lw = data(k0, k1)
             FS = _rmul(Fr, gains.S, ts)
             common = -_rmul(FS, gains.Tt, ts) - _rmul(Er, RH, ps)
-            B[:, :p] = common + _rmul(Lw, gains.KBPhi, ts) - Lx
             FSG = (FS.reshape(c * p, n) @ Gw).reshape(c, p, q)
-            badd[:, :p] = _rmul(-FSG - Lw, gains.Lc, ts)
-            if groups == 2:
-                B[:, p:] = common
-                badd[:, p:] = _rmul(-FSG, gains.Lc, ts)
+            for g, kind in enumerate(kinds):
+                cols = slice(g * p, (g + 1) * p)
+                if kind == "exact":
+                    B[:, cols] = common + _rmul(Lw, gains.KBPhi, ts) - Lx
+                    badd[:, cols] = _rmul(-FSG - Lw, gains.Lc, ts)
+                else:
+                    B[:, cols] = common
+                    badd[:, cols] = _rmul(-FSG, gains.Lc, ts)
             AzFS += Z[k0:k1].T @ FS.reshape(c, p * n)
             if many:
                 AxER += XU[k0:k1].T @ _rmul(Er, Rz, ps).reshape(c, p * m)
@@ -498,8 +509,8 @@ def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tan
         if A0f is not None:
             Pi -= Y0[cols] @ cho_solve(A0f, Y0[cols].T)
         out.append(0.5 * (Pi + Pi.T))
-    Hs = out[0]
-    GN = out[1] if groups == 2 else None
+    Hs = out[kinds.index("exact")] if exact else None
+    GN = out[kinds.index("gauss-newton")] if gauss_newton else None
     dx = dw = None
     if tangents:
         X0 = np.zeros((p, n)) if A0f is None else cho_solve(A0f, Y0[:p].T).T
@@ -644,14 +655,14 @@ def second_term(model, theta):
 # -- several maneuvers ------------------------------------------------------------------
 
 def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=False,
-                    prior=None, gauss_newton=True, second=True):
+                    prior=None, gauss_newton=True, second=True, exact=True):
     """J_T = prior + Σ_j α_j J*_j with its gradient, exact Hessian and Gauss–Newton matrix.
 
     As :func:`idbench.methods.smoothing_id.cost_and_gradient`: ``prior`` None takes the
     model's prior (½Σ w_i(θ_i − θ̄_i)², weights 1/σ², 0 without one: what
     ``Problem.prior_term`` adds), False leaves it out, a pair (mean, weight) gives it. The
     α-weighted gradient matrices are summed first, so the second-derivative term of the
-    model matrices is evaluated once for all maneuvers. ``gauss_newton`` as
+    model matrices is evaluated once for all maneuvers. ``gauss_newton``, ``exact`` as
     :func:`hessian`. ``second`` False leaves that term out (the Hessian of the tangent
     problems alone; :func:`add_second_term` completes it later from the result's G).
     Returns a :class:`Curvature`.
@@ -660,21 +671,22 @@ def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=
     system, jac = model.system(theta, jacobians=True)
     p = model.p
     J, grad = 0.0, np.zeros(p)
-    Hs = np.zeros((p, p))
+    Hs = np.zeros((p, p)) if exact else None
     GN = np.zeros((p, p)) if gauss_newton else None
     Gtot, x0s = None, []
     for man, alpha in zip(dataset.maneuvers, dataset.weights):
         cv = hessian(system, jac, man, x0bar, P0inv, x0_known=x0_known, steady=steady,
-                     gauss_newton=gauss_newton)
+                     gauss_newton=gauss_newton, exact=exact)
         x0s += cv.initial_states
         J += alpha * cv.cost
         grad = grad + alpha * cv.grad
-        Hs = Hs + alpha * cv.hessian
+        if exact:
+            Hs = Hs + alpha * cv.hessian
         if gauss_newton:
             GN = GN + alpha * cv.gauss_newton
         Gtot = ({k: alpha * v for k, v in cv.G.items()} if Gtot is None else
                 {k: Gtot[k] + alpha * v for k, v in cv.G.items()})
-    if second:
+    if second and exact:
         Hs = Hs + _symmetric_second(model, theta, Gtot)
     if prior is None:
         prior = model.prior()
@@ -683,7 +695,8 @@ def dataset_hessian(model, theta, dataset, x0bar, P0inv, x0_known=False, steady=
         d = theta - mean
         J += 0.5 * float(np.sum(weight * d * d))
         grad = grad + weight * d
-        Hs = Hs + np.diag(weight)
+        if exact:
+            Hs = Hs + np.diag(weight)
         if gauss_newton:
             GN = GN + np.diag(weight)
     return Curvature(float(J), grad, Hs, GN, Gtot, initial_states=tuple(x0s))
@@ -700,15 +713,16 @@ def add_second_term(model, theta, hessian, G):
     return hessian + _symmetric_second(model, np.asarray(theta, dtype=float), G)
 
 
-def problem_hessian(problem, theta, steady=False, gauss_newton=True, second=True):
+def problem_hessian(problem, theta, steady=False, gauss_newton=True, second=True,
+                    exact=True):
     """:func:`dataset_hessian` on an :class:`idbench.problem.Problem` (its x̄_0, P_0⁻¹,
-    known x_0 and prior): the curvature of the cost of smoothing identification (``second``
-    as :func:`dataset_hessian`). Counts
+    known x_0 and prior): the curvature of the cost of smoothing identification (``second``,
+    ``exact`` as :func:`dataset_hessian`). Counts
     one ``smoother`` and one ``tangent`` pass per maneuver in ``problem.passes``."""
     cv = dataset_hessian(problem.model, theta, problem.dataset, problem.x0bar,
                          problem.P0inv, problem.x0_known, steady,
                          prior=(problem.prior_mean, problem.prior_weight),
-                         gauss_newton=gauss_newton, second=second)
+                         gauss_newton=gauss_newton, second=second, exact=exact)
     problem.passes["smoother"] += len(problem.dataset.maneuvers)
     problem.passes["tangent"] += len(problem.dataset.maneuvers)
     return cv

@@ -206,6 +206,8 @@ def test_steady_state_sweep_with_frozen_gains(monkeypatch, many):
     exact = tangent.problem_hessian(problem, theta, steady=False)
     close(steady.hessian, exact.hessian, 1e-10)
     close(steady.gauss_newton, exact.gauss_newton, 1e-10)
+    gn_only = tangent.problem_hessian(problem, theta, steady=True, exact=False)
+    close(gn_only.gauss_newton, exact.gauss_newton, 1e-10)     # frozen fast path too
     close(steady.hessian, fd_hessian(problem, theta, steady=True))
     system = model.system(theta)
     pat, masks = man.patterns
@@ -322,6 +324,10 @@ def test_gauss_newton_matches_dense_variable_projection(name):
     assert cv.cost == pytest.approx(0.5 * float((A @ s_hat - b) @ (A @ s_hat - b)), rel=1e-9)
     close(cv.gauss_newton, GN)
     assert np.linalg.eigvalsh(cv.gauss_newton).min() > -1e-10 * np.abs(GN).max()
+    only = tangent.hessian(system, jac, man, problem.x0bar, problem.P0inv, problem.x0_known,
+                           exact=False)        # the Gauss–Newton columns alone
+    assert only.hessian is None
+    close(only.gauss_newton, GN)
 
 
 # -- derivative of the smoothed trajectory ------------------------------------------------

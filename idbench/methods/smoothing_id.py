@@ -81,7 +81,7 @@ class SmoothingObjective(Objective):
         second derivatives (in continuous time the ZOH's, a block Fréchet derivative per
         parameter: a third of a Hessian's cost on BO-105 and 0.15 % of its norm), which
         :meth:`final_curvature` adds once at the answer — or, where that is not positive
-        definite, the Gauss–Newton matrix (a second sweep)."""
+        definite, the Gauss–Newton matrix (a second sweep with its p columns only)."""
         from idbench.tangent import problem_hessian
         if self.curvature == "none" or not curvature:
             return self.trial(x)
@@ -89,7 +89,8 @@ class SmoothingObjective(Objective):
         cv = problem_hessian(self.problem, x, self.steady, gauss_newton=False, second=False)
         matrix = cv.hessian
         if not positive_definite(matrix):
-            matrix = problem_hessian(self.problem, x, self.steady, second=False).gauss_newton
+            matrix = problem_hessian(self.problem, x, self.steady, second=False,
+                                     exact=False).gauss_newton
         return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
 
     def hessian(self, x):
