@@ -44,8 +44,6 @@ class FitResult:
     bounds: tuple = ()             # (lower, upper) of θ, when the method had bounds
     # the CRB covariance of θ̂ (p × p; its diagonal is crb²), when the method provides it;
     # the JSON's correlation matrix comes from it (null without).
-    # TODO(driver): fill it in build_result — inv(M) of the Gauss–Newton curvature, the BFGS
-    # matrix or the inverse finite-difference Hessian, θ block only.
     covariance: np.ndarray | None = None
     # what idbench.identify attaches (never set by a method): the model and the data it was
     # fitted to, and the process CPU seconds of the fit
@@ -59,11 +57,17 @@ class FitResult:
         if self.converged and not np.all(np.isfinite(self.estimates)):
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "non-finite estimates; " + self.message)
-        away = runaway(self.trace, self.names, self.bounds)
+        away, to_bound = runaway(self.trace, self.names, self.bounds)
         if away:
             object.__setattr__(self, "converged", False)
             object.__setattr__(self, "message", "no minimum: parameters run away ("
                                + ", ".join(away) + "); " + self.message)
+        if to_bound:
+            object.__setattr__(self, "converged", False)
+            object.__setattr__(self, "message", "no minimum inside the bounds: "
+                               + ", ".join(to_bound) + " (the optimum lies on the bound, "
+                               "which the method cannot reach: fix the parameter there, or "
+                               "bound it away); " + self.message)
 
     def attach(self, model=None, dataset=None, cpu_seconds=math.nan, compile_seconds=math.nan,
                compiled=0):
@@ -237,16 +241,28 @@ RUNAWAY = 1e3
 
 
 def runaway(trace, names, bounds=()):
-    """Parameters that grew by more than RUNAWAY times their start scale (max(|θ₀|, 1)) or
-    shrank below 1/RUNAWAY of a nonzero start: the mark of a cost with no minimum (e.g. an
-    input gain and an output gain free together). A parameter that ends on one of its
-    ``bounds`` (lower, upper) is held there, not running away."""
+    """(run away, heading for a bound): parameters that grew by more than RUNAWAY times
+    their start scale (max(|θ₀|, 1)) or shrank below 1/RUNAWAY of a nonzero start — the mark
+    of a cost with no minimum (e.g. an input gain and an output gain free together) — and,
+    as "NAME → lower bound B" items, those of them that shrank towards a bound they cannot
+    reach (a noise variance whose likelihood maximum is 0: Q, R must stay positive definite
+    at every trial point). A parameter that ends on one of its ``bounds`` (lower, upper) is
+    held there, not running away."""
     if len(trace) < 2:
-        return []
-    t0, t1 = np.abs(trace[0].theta), np.abs(trace[-1].theta)
+        return [], []
+    start, end = trace[0].theta, trace[-1].theta
+    t0, t1 = np.abs(start), np.abs(end)
     grew = t1 > RUNAWAY * np.maximum(t0, 1.0)
     shrank = (t0 > 0) & (t1 < t0 / RUNAWAY)
+    heading = []
     if len(bounds) == 2:
-        end = trace[-1].theta
-        shrank &= ~((end == bounds[0]) | (end == bounds[1]))
-    return [n for n, bad in zip(names, grew | shrank) if bad]
+        lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), end.shape) for b in bounds)
+        shrank &= ~((end == lo) | (end == hi))
+        for i in np.flatnonzero(shrank):
+            for side, b in (("lower", lo[i]), ("upper", hi[i])):
+                if np.isfinite(b) and abs(end[i] - b) < abs(start[i] - b) / RUNAWAY:
+                    heading.append(f"{names[i]} → {side} bound {b:g}")
+                    shrank[i] = False
+                    break
+    away = [n for n, bad in zip(names, grew | shrank) if bad]
+    return away, heading

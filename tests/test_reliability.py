@@ -55,6 +55,24 @@ def test_cost_without_minimum_is_not_converged_and_names_the_runaways():
         assert "run away" in res.message and "b" in res.message and "c" in res.message
 
 
+def test_a_variance_whose_optimum_is_zero_is_said_to_head_for_its_bound():
+    """The scalar model with q and r unknown on 31 samples: for this noise realization the
+    likelihood's maximum in q is at 0, which a method cannot reach (Q must stay positive
+    definite). With q ≥ 0 declared the answer says q → lower bound 0; without a bound it is a
+    parameter running away. Either way: not converged."""
+    from test_smoothing_ml import noise_data, scalar_noise_doc
+    doc = scalar_noise_doc(31)
+    data = noise_data(model_from_dict(doc), 31, 3)
+    method = get_method("smoothing-ml")
+    free = method.fit(Problem(model_from_dict(doc), data), method.parse_options({}))
+    doc["parameters"]["q"]["lower"] = 0.0
+    bounded = method.fit(Problem(model_from_dict(doc), data), method.parse_options({}))
+    assert not free.converged and not bounded.converged
+    assert "run away (q)" in free.message and "bound" not in free.message
+    assert "q → lower bound 0" in bounded.message and "run away" not in bounded.message
+    assert bounded.estimates[2] < 1e-6 * doc["parameters"]["q"]["initial"]
+
+
 def test_singular_information_gives_infinite_crb_not_a_crash():
     """b and d multiply inputs that are zero throughout: J does not depend on them. Their
     CRB is null (infinite) and the message names them; c keeps its finite bound."""
