@@ -22,7 +22,7 @@ from scipy.linalg import expm, expm_frechet
 
 from .errors import EvaluationError, InputError, quote
 from .expr import NOT_NUMBERS, Expr, ExprError
-from .linalg import positive_definite
+from .linalg import expm_frechet_many, positive_definite
 
 DISCRETE = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 CONTINUOUS = ("A", "B", "B_w", "H", "D")
@@ -280,12 +280,24 @@ class Model:
         Mc[:n, n + nu:] = mats["B_w"]
         return Mc * self.dt
 
+    def augmented_derivatives(self, jacs):
+        """∂Mc/∂θ_i for every parameter (p, s, s), from the jacobians of A, B, B_w."""
+        n, nu = self.n, len(self.inputs)
+        size = n + nu + len(self.noises)
+        dM = np.zeros((self.p, size, size))
+        dM[:, :n, :n] = jacs["A"]
+        dM[:, :n, n:n + nu] = jacs["B"]
+        dM[:, :n, n + nu:] = jacs["B_w"]
+        return dM * self.dt
+
     def system(self, theta, jacobians=False):
         """The discrete :class:`System` at θ; with ``jacobians`` also ∂X/∂θ, X ∈ DISCRETE and
         Q, R (zero unless they hold noise parameters), dense (p, rows, cols).
 
         Continuous: Φ, Γu, Γw are the blocks of expm(Mc) (docs/methods.md §1); ∂/∂θ_i through
-        ``expm_frechet(Mc, ∂Mc/∂θ_i)`` (p calls; only the ML and augmented methods need them).
+        the Fréchet derivatives L(Mc, ∂Mc/∂θ_i), all parameters in one
+        :func:`idbench.linalg.expm_frechet_many` (only the ML, augmented and Newton
+        methods need them).
         """
         ev = self.evaluate(theta)
         if not jacobians:
@@ -293,12 +305,10 @@ class Model:
         jacs = {k: ev.jacobian(k, self.p) for k in ev.keys}
         if self.time == "continuous":
             n, nu = self.n, len(self.inputs)
+            dM = self.augmented_derivatives(jacs)
+            live = np.flatnonzero(np.any(dM.reshape(self.p, -1), axis=1))
             dE = np.zeros((self.p,) + ev.Mc.shape)
-            for i in range(self.p):
-                dM = self._augmented({"A": jacs["A"][i], "B": jacs["B"][i],
-                                      "B_w": jacs["B_w"][i]})
-                if np.any(dM):
-                    dE[i] = expm_frechet(ev.Mc, dM, compute_expm=False)
+            dE[live] = expm_frechet_many(ev.Mc, dM[live])
             jacs = {"Phi": dE[:, :n, :n], "Gamma_u": dE[:, :n, n:n + nu],
                     "Gamma_w": dE[:, :n, n + nu:],
                     **{k: jacs[k] for k in ("H", "D") + tuple(self.noise)}}

@@ -38,7 +38,7 @@ steps) and N·p·n for the tangents when asked for.
 
 The second derivatives of the model matrices (:func:`second_term`) are exact: expression
 Hessians of the parse trees and, in continuous time, the second Fréchet derivative of the
-zero-order hold through one block ``expm_frechet`` per parameter.
+zero-order hold (block Fréchet derivatives, all parameters at once).
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ from numba import njit
 from scipy.linalg import cho_factor, cho_solve, expm_frechet
 
 from .expr import affine_form
-from .linalg import positive_definite
+from .linalg import expm_frechet_many, positive_definite
 from .kernels import cholesky_inplace, cholesky_solve_inplace, riccati_converged
 from .smoother import (FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices,
                        smooth)
@@ -614,8 +614,9 @@ def second_term(model, theta):
     Discrete time: the Hessians of the non-affine expression entries. Continuous time,
     E = expm(Mc) (the zero-order hold): ⟨G_E, ∂²E⟩ = ⟨G_E, L²(Mc; ∂_iMc, ∂_jMc)⟩ +
     ⟨L(Mcᵀ, G_E), ∂²Mc⟩, with the first term ⟨∂_j L(Mcᵀ, G_E), ∂_iMc⟩: the derivative of
-    the Fréchet adjoint is the upper right block of one ``expm_frechet`` of
-    [[Mcᵀ, G_E], [0, Mcᵀ]] in the direction diag(∂_jMcᵀ, ∂_jMcᵀ), once per parameter.
+    the Fréchet adjoint is the upper right block of the Fréchet derivative of expm at
+    [[Mcᵀ, G_E], [0, Mcᵀ]] in the direction diag(∂_jMcᵀ, ∂_jMcᵀ), all parameters in one
+    :func:`idbench.linalg.expm_frechet_many`.
     """
     theta = np.asarray(theta, dtype=float).copy()
 
@@ -631,19 +632,13 @@ def second_term(model, theta):
         Bm = np.zeros((2 * s, 2 * s))
         Bm[:s, :s] = Bm[s:, s:] = Mc.T
         Bm[:s, s:] = GE
-        dM = np.zeros((p, s, s))
-        dM[:, :n, :n] = ev.jacobian("A", p)
-        dM[:, :n, n:n + nu] = ev.jacobian("B", p)
-        dM[:, :n, n + nu:] = ev.jacobian("B_w", p)
-        dM *= model.dt
+        dM = model.augmented_derivatives({k: ev.jacobian(k, p) for k in ("A", "B", "B_w")})
+        live = np.flatnonzero(np.any(dM.reshape(p, -1), axis=1))
+        Db = np.zeros((live.size, 2 * s, 2 * s))
+        Db[:, :s, :s] = Db[:, s:, s:] = dM[live].transpose(0, 2, 1)
+        Gam = expm_frechet_many(Bm, Db)[:, :s, s:]               # (live, s, s)
         out = np.zeros((p, p))
-        Db = np.zeros((2 * s, 2 * s))
-        for j in range(p):
-            if not np.any(dM[j]):
-                continue
-            Db[:s, :s] = Db[s:, s:] = dM[j].T
-            Gam = expm_frechet(Bm, Db, compute_expm=False)[:s, s:]
-            out[:, j] = np.tensordot(dM, Gam, axes=([1, 2], [0, 1]))
+        out[:, live] = dM.reshape(p, s * s) @ Gam.reshape(live.size, s * s).T
         Lc = expm_frechet(Mc.T, GE, compute_expm=False) * model.dt
         weights = {"A": Lc[:n, :n], "B": Lc[:n, n:n + nu], "B_w": Lc[:n, n + nu:],
                    "H": G["H"], "D": G["D"]}
