@@ -17,8 +17,9 @@ Frobenius convention dJ = ⟨G_X, dX⟩_F (G_Q, G_R symmetric: valid for symmetr
 perturbations), "x0bar" and, time varying, "P0" (symmetric). :func:`dataset_gradient` sums
 the α-weighted G over maneuvers and pulls them back to θ once (Model.pull_back).
 
-Algorithm: ONE forward pass storing what the backward sweep needs, then ONE backward
-(adjoint) sweep, whatever the number of parameters.
+Algorithm: ONE forward pass, then ONE backward (adjoint) sweep, whatever the number of
+parameters (the exact filter's forward quantities are recomputed once, segment by segment:
+checkpointing, below).
 
 *Steady state.* The filter is the recursion x̄_{k+1} = A_p x̄_k + ΦK_p c_k + Γu u_k with
 A_p = Φ(I − K_pH) and c_k = z_k − Du_k on the present channels; its adjoint
@@ -43,10 +44,10 @@ channels: Σ = H_pPH_pᵀ + R_p is then Σ_ss and an identity block, K and w van
 missing channels, ln|Σ| and eᵀΣ⁻¹e are those of the present ones, and every per-sample
 array keeps the shape of a full sample. Per sample: e = z − Du − H_px, Σ = LLᵀ
 (Cholesky), Σ⁻¹ = L⁻ᵀL⁻¹, K = PH_pᵀΣ⁻¹, w = Σ⁻¹e, x̂ = x + Ke, P_u = P − KH_pP (= P − KΣKᵀ),
-T = ΦP_u, x' = Φx̂ + Γu u, P' = sym(TΦᵀ) + ΓwQΓwᵀ. The forward pass stores x, x̂, T, Kᵀ,
-Σ⁻¹, w per sample; the backward sweep carries α = ∂J/∂x_k and Π = ∂J/∂P_k (symmetric)
-through the adjoint of the Riccati recursion, O(n³) per sample: with α', Π' those of
-sample k+1, β = Φᵀα', Π_u = ΦᵀΠ'Φ,
+T = ΦP_u, x' = Φx̂ + Γu u, P' = sym(TΦᵀ) + ΓwQΓwᵀ. The backward sweep needs x, x̂, T, Kᵀ,
+Σ⁻¹, w of every sample; it carries α = ∂J/∂x_k and Π = ∂J/∂P_k (symmetric) through the
+adjoint of the Riccati recursion, O(n³) per sample: with α', Π' those of sample k+1,
+β = Φᵀα', Π_u = ΦᵀΠ'Φ,
 
     g_e = w + Kᵀβ,   α = β − H_pᵀg_e,
     G_Σ = KᵀΠ_uK + ½Σ⁻¹ − ½wwᵀ − sym(Kᵀβwᵀ)          (present channel pairs only),
@@ -55,9 +56,25 @@ sample k+1, β = Φᵀα', Π_u = ΦᵀΠ'Φ,
     G_Φ += α'x̂ᵀ + 2Π'T,   G_Γu += α'uᵀ,   G_D −= g_euᵀ,   G_Γw = 2(ΣΠ')ΓwQ,  G_Q = Γwᵀ(ΣΠ')Γw,
 
 and ∂J/∂x̄_0 = α_0, ∂J/∂P_0 = Π_0. The sums Σ2Π'T and ΣZ_kP_k (P_k = T_{k−1}Φᵀ + ΓwQΓwᵀ)
-are matrix products over chunks of CHUNK samples, the outer products one product over the
-record; the per-sample n×n products call BLAS dgemm directly. Memory: about
-N(n² + 2mn + m² + 3n + 3m) doubles (≈ 3.8 KB per sample for BO-105, n = 12, m = 11).
+are matrix products over chunks of CHUNK samples, the outer products one product per
+segment; the per-sample n×n products call BLAS dgemm directly.
+
+*Checkpointing.* The record is cut into segments of S = SEGMENT samples from its end (the
+first segment takes the remainder; records up to S samples are one segment). The forward
+pass runs the filter segment by segment and keeps only (x_k, P_k, T_{k−1}) at each
+segment's first sample; the backward sweep, from the last segment to the first, reruns the
+same forward kernel from that checkpoint (the same arithmetic: J and the recomputed
+quantities are those of one uninterrupted pass, bit for bit) into one buffer of S samples
+and sweeps it back at once (the last segment's quantities are still there). S is a multiple
+of CHUNK, so the chunk sums are those of the one-segment sweep; G differs from it by the
+rounding of the per-segment outer products (~1e-15 relative). Each sample is filtered twice
+and swept back once: on BO-105 (n = 12, m = 11) about 1.3× the time of storing the whole
+record at N = 1e4 and 1e5, the same time per sample at 1e6 (where storing took 2.6× more,
+tools/adjoint_checkpoint.py); S from 1024 to 3072 samples within 3 % of each other, 4096
+8 % slower at N = 1e6 (the buffer outgrows the cache), 2048 chosen.
+Memory: S(n² + mn + m² + 4n + 3m) doubles for the buffer (≈ 3.8 KB per sample, 7.8 MB for
+BO-105) and 2n² + n per segment for the checkpoints (≈ 1.2 B per sample of the record), on
+top of the record itself.
 
 Covariance entries below TINY in magnitude (1e-200) are set to zero in both sweeps, so
 that states whose variance decays to nothing (noise-free lags; BO-105 with its proper P_0)
@@ -79,6 +96,7 @@ from .linalg import sym
 KEYS = ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")
 TINY = 1e-200          # covariance entries below this magnitude are flushed to zero
 CHUNK = 64             # samples per BLAS product in the time-varying backward sweep
+SEGMENT = 32 * CHUNK   # samples per checkpoint segment of the time-varying adjoint
 
 
 # -- helpers ------------------------------------------------------------------------------
@@ -301,23 +319,27 @@ def steady_cost_gradient(system, maneuver, x0bar, workspace=None):
 
 
 @njit(cache=True)
-def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x0, P0, tiny,
+def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x, P, last, tiny, acc,
                 X, Xh, Tst, Kst, Sst, Wst):
-    """Time-varying Kalman filter (see the module docstring) storing x_k, x̂_k, T_k = ΦP_u,k,
-    Kᵀ_k = Σ_k⁻¹H_pP_k, Σ_k⁻¹ and w_k = Σ_k⁻¹e_k (Σ⁻¹ = L⁻ᵀL⁻¹ from the Cholesky factor L).
+    """Time-varying Kalman filter over one segment (see the module docstring) storing x_k,
+    x̂_k, T_k = ΦP_u,k, Kᵀ_k = Σ_k⁻¹H_pP_k, Σ_k⁻¹ and w_k = Σ_k⁻¹e_k (Σ⁻¹ = L⁻ᵀL⁻¹ from the
+    Cholesky factor L) for its samples (local index k).
+
+    ``x``, ``P`` hold x_k, P_k of the segment's first sample on entry and those of the sample
+    after it on exit (unchanged after the record's last sample: ``last``, whose T is 0);
+    ``acc`` = [½Σe_kᵀw_k, Σ ln|Σ_k|] is carried on from the previous segment, so that
+    running the record in segments is the same arithmetic as in one.
 
     Pattern p = pat[k] (< 0: nothing measured) enters as H_p (H with zero rows for its
     missing channels), R_p (R_ss, and 1 on the diagonal of a missing channel) and
     e_k = 0 on missing channels: Σ is then R_ss's block and an identity block, so Kᵀ and w
     vanish on missing channels and every array keeps the shape of a full sample (dgemm on
-    fixed shapes, :func:`_mm`). Returns (½Σe_kᵀw_k, Σ ln|Σ_k|, ok)."""
+    fixed shapes, :func:`_mm`). Returns False where some Σ_k is not positive definite."""
     N, m = C.shape
     n = Phi.shape[0]
     iw = np.zeros(6, dtype=np.int32)
     cw = np.array([78, 84], dtype=np.uint8)
     dw = np.array([1.0, 0.0])
-    x = x0.copy()
-    P = P0.copy()
     Pu = np.zeros((n, n))
     Pn = np.zeros((n, n))
     HP = np.zeros((m, n))
@@ -325,8 +347,8 @@ def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x0, P0, tiny,
     Li = np.zeros((m, m))
     xh = np.zeros(n)
     e = np.zeros(m)
-    quad = 0.0
-    logdet = 0.0
+    quad = acc[0]
+    logdet = acc[1]
     for k in range(N):
         for i in range(n):
             X[k, i] = x[i]
@@ -347,7 +369,7 @@ def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x0, P0, tiny,
                 for b in range(m):
                     L[a, b] += Rp[a, b]
             if not _chol(L, m):
-                return np.inf, np.inf, False
+                return False
             for a in range(m):                     # L⁻¹ by forward substitution
                 for j in range(m):
                     Li[a, j] = 0.0
@@ -386,7 +408,7 @@ def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x0, P0, tiny,
         for i in range(n):
             Xh[k, i] = xh[i]
         T = Tst[k]
-        if k == N - 1:
+        if last and k == N - 1:
             for i in range(n):
                 for j in range(n):
                     T[i, j] = 0.0
@@ -405,26 +427,28 @@ def _tv_forward(Phi, PhiT, GQG, pat, Hpb, HpTb, Rpb, C, GU, x0, P0, tiny,
                 if -tiny < s < tiny:
                     s = 0.0
                 P[i, j] = s
-    return quad, logdet, True
+    acc[0] = quad
+    acc[1] = logdet
+    return True
 
 
 @njit(cache=True)
 def _tv_backward(Phi, PhiT, pat, pmm, Hpb, HpTb, P0, Tst, Kst, Sst, Wst, chunk, tiny,
-                 Aadj, Ge, GR, G1, GZ, GZ0, SZ, SPi, Pi):
-    """Adjoint sweep of :func:`_tv_forward` (see the module docstring; ``pmm`` the 0/1
-    matrix of present channel pairs per pattern). Writes α_k (Aadj), g_e,k (Ge);
-    accumulates G_R (GR), Σ Π_{k+1}T_k (G1), Σ_{k≥1} Z_kT_{k−1} (GZ), Z_0P_0 (GZ0),
-    Σ_{k≥1} Z_kᵀ (SZ), Σ Π_{k+1} (SPi); leaves Π_0 in Pi. The n×n products call dgemm
-    (:func:`_mm`), the chunk sums np.dot."""
+                 first, last, alpha, Pi, Aadj, Ge, GR, G1, GZ, GZ0, SZ, SPi):
+    """Adjoint sweep of :func:`_tv_forward` over one segment (see the module docstring;
+    ``pmm`` the 0/1 matrix of present channel pairs per pattern; local index k). ``Tst`` has
+    one more row than the segment: Tst[0] = T of the sample before it (unused when
+    ``first``: the record's first segment), Tst[k + 1] = T_k. ``alpha``, ``Pi`` hold α, Π of
+    the sample after the segment on entry (unused when ``last``: it ends the record) and
+    α, Π of its first sample on exit. Writes α_k (Aadj), g_e,k (Ge); accumulates G_R (GR),
+    Σ Π_{k+1}T_k (G1), Σ_{k≥1} Z_kT_{k−1} (GZ), Z_0P_0 (GZ0), Σ_{k≥1} Z_kᵀ (SZ),
+    Σ Π_{k+1} (SPi). The n×n products call dgemm (:func:`_mm`), the chunk sums np.dot over
+    chunks aligned on the segment's end."""
     N, m = Ge.shape
     n = Phi.shape[0]
     iw = np.zeros(6, dtype=np.int32)
     cw = np.array([78, 84], dtype=np.uint8)
     dw = np.array([1.0, 0.0])
-    alpha = np.zeros(n)
-    for i in range(n):
-        for j in range(n):
-            Pi[i, j] = 0.0
     W = np.zeros((n, n))
     Pu = np.zeros((n, n))
     Dm = np.zeros((n, n))
@@ -445,7 +469,7 @@ def _tv_backward(Phi, PhiT, pat, pmm, Hpb, HpTb, P0, Tst, Kst, Sst, Wst, chunk, 
             jb = k - k0
             Pk = Pib[jb]
             Zt = Ztb[jb]
-            if k < N - 1:
+            if not (last and k == N - 1):
                 for i in range(n):
                     for j in range(n):
                         Pk[i, j] = Pi[i, j]
@@ -529,7 +553,7 @@ def _tv_backward(Phi, PhiT, pat, pmm, Hpb, HpTb, P0, Tst, Kst, Sst, Wst, chunk, 
                         Pi[i, j] = s
             for i in range(n):
                 Aadj[k, i] = alpha[i]
-            if k == 0:
+            if first and k == 0:
                 GZ0 += np.dot(Zt.T, P0)            # Z_0P_0
         b = k1 - k0                                # the chunk's sums and BLAS products
         for jb in range(b):
@@ -537,18 +561,18 @@ def _tv_backward(Phi, PhiT, pat, pmm, Hpb, HpTb, P0, Tst, Kst, Sst, Wst, chunk, 
             for i in range(n):
                 for j in range(n):
                     SPi[i, j] += Pk[i, j]
-        s0 = 1 if k0 == 0 else 0
+        s0 = 1 if first and k0 == 0 else 0
         for jb in range(s0, b):
             Zt = Ztb[jb]
             for i in range(n):
                 for a in range(m):
                     SZ[i, a] += Zt[i, a]
         P2 = Pib[:b].reshape(b * n, n)
-        T2 = Tst[k0:k1].reshape(b * n, n)
+        T2 = Tst[k0 + 1:k1 + 1].reshape(b * n, n)
         G1 += np.dot(P2.T, T2)
         if b > s0:
             Z2 = Ztb[s0:b].reshape((b - s0) * n, m)
-            T3 = Tst[k0 + s0 - 1:k1 - 1].reshape((b - s0) * n, n)
+            T3 = Tst[k0 + s0:k1].reshape((b - s0) * n, n)
             GZ += np.dot(Z2.T, T3)
         k1 = k0
 
@@ -565,19 +589,31 @@ def _padded_patterns(H, R, masks):
     return Hp, HpT, np.ascontiguousarray(Rp), pair
 
 
-def tv_cost_gradient(system, maneuver, x0bar, P0, workspace=None):
+def segment_length(N):
+    """Samples per checkpoint segment of the exact adjoint for a record of N samples: N
+    itself up to SEGMENT (one segment, nothing recomputed), else SEGMENT (a multiple of
+    CHUNK, so that the backward sweep's chunks are the one-segment sweep's)."""
+    return max(N, 1) if N <= SEGMENT else SEGMENT
+
+
+def tv_cost_gradient(system, maneuver, x0bar, P0, workspace=None, *, segment=None):
     """(J, G) of the exact time-varying filter-error cost of one maneuver from (x̄_0, P_0)
     (docs/methods.md §3): J = ½Σ(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|), as idbench.smoother.kalman's
     quad + ½ logdet; G = ∂J/∂{Phi, Gamma_u, Gamma_w, H, D, Q, R, x0bar, P0}.
 
-    One forward pass, one backward sweep through the adjoint of the Riccati recursion.
-    ``workspace`` (idbench.smoother.Workspace) lends the record-length arrays. Raises
+    One forward pass keeping (x_k, P_k, T_{k−1}) at the start of each segment of
+    ``segment`` samples (default :func:`segment_length`; the first segment takes the
+    remainder), then the backward sweep through the adjoint of the Riccati recursion,
+    segment by segment from the last: each segment's forward quantities are recomputed from
+    its checkpoint by the same kernel (the same arithmetic) into one segment-sized buffer
+    just before it is swept back (the last segment's are still there from the forward
+    pass). ``workspace`` (idbench.smoother.Workspace) lends the arrays. Raises
     idbench.filtering.FilterError when some Σ_k is not positive definite."""
     Phi, Gu, Gw, H, D, Q, R = (np.ascontiguousarray(a, dtype=float) for a in
                                (system.Phi, system.Gamma_u, system.Gamma_w, system.H,
                                 system.D, system.Q, system.R))
     n, m = Phi.shape[0], H.shape[0]
-    u, z = maneuver.u, maneuver.z
+    u, z, mask = maneuver.u, maneuver.z, maneuver.mask
     N = z.shape[0]
     pat, masks = maneuver.patterns
     Hp, HpT, Rp, pair = _padded_patterns(H, R, masks)
@@ -587,34 +623,70 @@ def tv_cost_gradient(system, maneuver, x0bar, P0, workspace=None):
     x0bar = np.asarray(x0bar, dtype=float)
     GQG = sym(Gw @ Q @ Gw.T)
     PhiT = np.ascontiguousarray(Phi.T)
-    C = _buffer(workspace, "C", (N, m))         # z − Du, 0 on missing channels
-    np.matmul(u, D.T, out=C)
-    np.subtract(z, C, out=C)
-    if not maneuver.mask.all():
-        C *= maneuver.mask
-    GU = _buffer(workspace, "GU", (N, n))
-    np.matmul(u, Gu.T, out=GU)
-    X, Xh = _buffer(workspace, "X", (N, n)), _buffer(workspace, "Xh", (N, n))
-    Tst = _buffer(workspace, "T", (N, n, n))
-    Kst = _buffer(workspace, "K", (N, m, n))
-    Sst = _buffer(workspace, "S", (N, m, m))
-    Wst = _buffer(workspace, "w", (N, m))
-    quad, logdet, ok = _tv_forward(Phi, PhiT, GQG, pat, Hp, HpT, Rp, C, GU,
-                                   x0bar, P0, TINY, X, Xh, Tst, Kst, Sst, Wst)
-    if not ok:
-        raise flt.FilterError("innovation covariance not positive definite")
-    J = quad + 0.5 * logdet
-    Aadj, Ge = _buffer(workspace, "Aadj", (N, n)), _buffer(workspace, "Ge", (N, m))
+    S = segment_length(N) if segment is None else int(segment)
+    nseg = max(1, -(-N // S))
+    bounds = [0] + [N - (nseg - j) * S for j in range(1, nseg)] + [N]
+    masked = not mask.all()
+    # checkpoints and the segment buffers
+    ckx, ckP, ckT = (_buffer(workspace, "tv.ckx", (nseg, n)),
+                     _buffer(workspace, "tv.ckP", (nseg, n, n)),
+                     _buffer(workspace, "tv.ckT", (nseg, n, n)))
+    Cb, GUb = _buffer(workspace, "tv.C", (S, m)), _buffer(workspace, "tv.GU", (S, n))
+    X, Xh = _buffer(workspace, "tv.X", (S, n)), _buffer(workspace, "tv.Xh", (S, n))
+    Tb = _buffer(workspace, "tv.T", (S + 1, n, n))
+    Kb, Sb = _buffer(workspace, "tv.K", (S, m, n)), _buffer(workspace, "tv.S", (S, m, m))
+    Wb, Geb = _buffer(workspace, "tv.w", (S, m)), _buffer(workspace, "tv.Ge", (S, m))
+    Ab = _buffer(workspace, "tv.Aadj", (S + 1, n))
+
+    def forward(j, x, P, acc):
+        """Segment j's forward quantities into the buffers, from x, P (advanced in place)."""
+        k0, k1 = bounds[j], bounds[j + 1]
+        b = k1 - k0
+        C = Cb[:b]                                 # z − Du, 0 on missing channels
+        np.matmul(u[k0:k1], D.T, out=C)
+        np.subtract(z[k0:k1], C, out=C)
+        if masked:
+            C *= mask[k0:k1]
+        np.matmul(u[k0:k1], Gu.T, out=GUb[:b])
+        if not _tv_forward(Phi, PhiT, GQG, pat[k0:k1], Hp, HpT, Rp, C, GUb[:b], x, P,
+                           k1 == N, TINY, acc, X[:b], Xh[:b], Tb[1:b + 1], Kb[:b], Sb[:b],
+                           Wb[:b]):
+            raise flt.FilterError("innovation covariance not positive definite")
+
+    acc = np.zeros(2)                              # [½Σe_kᵀw_k, Σ ln|Σ_k|]
+    x, P = x0bar.copy(), P0.copy()
+    ckT[0] = 0.0
+    for j in range(nseg):
+        ckx[j], ckP[j] = x, P
+        if j:
+            ckT[j] = Tb[bounds[j] - bounds[j - 1]]   # T of the sample before segment j
+        forward(j, x, P, acc)
+    J = acc[0] + 0.5 * acc[1]
     GR, G1, GZ, GZ0, SZt = (np.zeros((m, m)), np.zeros((n, n)), np.zeros((m, n)),
                             np.zeros((m, n)), np.zeros((n, m)))
-    SPi, Pi0 = np.zeros((n, n)), np.zeros((n, n))
-    _tv_backward(Phi, PhiT, pat, pair, Hp, HpT, P0, Tst, Kst, Sst, Wst, CHUNK, TINY,
-                 Aadj, Ge, GR, G1, GZ, GZ0, SZt, SPi, Pi0)
-    A1 = Aadj[1:]
-    G = {"Phi": A1.T @ Xh[:-1] + 2.0 * G1, "Gamma_u": A1.T @ u[:-1],
-         "Gamma_w": 2.0 * SPi @ Gw @ Q, "H": GZ0 + GZ @ Phi.T + SZt.T @ GQG - Ge.T @ X,
-         "D": -(Ge.T @ u), "Q": sym(Gw.T @ SPi @ Gw), "R": sym(GR),
-         "x0bar": Aadj[0].copy() if N else np.zeros(n), "P0": sym(Pi0)}
+    SPi, Pi, alpha = np.zeros((n, n)), np.zeros((n, n)), np.zeros(n)
+    AXh, AU = np.zeros((n, n)), np.zeros((n, u.shape[1]))
+    GeX, GeU = np.zeros((m, n)), np.zeros((m, u.shape[1]))
+    for j in range(nseg - 1, -1, -1):
+        k0, k1 = bounds[j], bounds[j + 1]
+        b = k1 - k0
+        if j < nseg - 1:
+            forward(j, ckx[j].copy(), ckP[j].copy(), np.zeros(2))
+        Tb[0] = ckT[j]
+        Ab[b] = alpha                              # α of the sample after the segment
+        _tv_backward(Phi, PhiT, pat[k0:k1], pair, Hp, HpT, P0, Tb[:b + 1], Kb[:b], Sb[:b],
+                     Wb[:b], CHUNK, TINY, j == 0, j == nseg - 1, alpha, Pi, Ab[:b],
+                     Geb[:b], GR, G1, GZ, GZ0, SZt, SPi)
+        h = b - 1 if k1 == N else b                # Σα_{k+1}[x̂_k; u_k]ᵀ over k < N − 1
+        if h > 0:
+            AXh += Ab[1:h + 1].T @ Xh[:h]
+            AU += Ab[1:h + 1].T @ u[k0:k0 + h]
+        GeX += Geb[:b].T @ X[:b]
+        GeU += Geb[:b].T @ u[k0:k1]
+    G = {"Phi": AXh + 2.0 * G1, "Gamma_u": AU,
+         "Gamma_w": 2.0 * SPi @ Gw @ Q, "H": GZ0 + GZ @ Phi.T + SZt.T @ GQG - GeX,
+         "D": -GeU, "Q": sym(Gw.T @ SPi @ Gw), "R": sym(GR),
+         "x0bar": alpha.copy() if N else np.zeros(n), "P0": sym(Pi)}
     return float(J), G
 
 

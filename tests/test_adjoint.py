@@ -168,6 +168,46 @@ def test_tv_gradient_with_known_initial_state():
     assert_gradients(G, fd)
 
 
+def checkpoint_case(N, seed, unmeasured=()):
+    """random_case's model and record with extra gaps: whole samples ``unmeasured`` and one
+    channel missing on either side of every 8-sample boundary counted from the end."""
+    system, man, x0bar, P0 = random_case(3, 2, 2, 1, N, seed)
+    z = np.where(man.mask, man.z, np.nan)
+    z[list(unmeasured)] = np.nan
+    for k in range(N % 8 or 8, N, 8):
+        z[k - 1, 0] = z[k, 1] = np.nan
+    return system, make_maneuver(man.u, z), x0bar, P0
+
+
+@pytest.mark.parametrize("N, segment, unmeasured", [
+    (43, 8, ()),                         # 43 = 3 + 5·8: a short first segment
+    (48, 8, range(16, 24)),              # six segments, the third one never measured
+], ids=["remainder", "unmeasured-segment"])
+def test_tv_checkpointed_gradient_matches_central_differences(N, segment, unmeasured):
+    system, man, x0bar, P0 = checkpoint_case(N, 12, unmeasured)
+    J, G = tv_cost_gradient(system, man, x0bar, P0, segment=segment)
+    assert J == pytest.approx(tv_reference(system, man, x0bar, P0), rel=1e-12)
+    fd = central_differences(lambda s, x0, P: tv_reference(s, man, x0, P), system, x0bar, P0)
+    assert_gradients(G, fd)
+
+
+def test_tv_segments_agree_with_one_segment():
+    """Segments of 5, 64 (= CHUNK: aligned chunks), 100 and 299 samples against one segment
+    of all 300, also with a workspace reused across segment lengths."""
+    from idbench.smoother import Workspace
+    system, man, x0bar, P0 = checkpoint_case(300, 13, unmeasured=(63, 64, 200))
+    J1, G1 = tv_cost_gradient(system, man, x0bar, P0, segment=300)
+    ws = Workspace()
+    for segment in (5, 64, 100, 299, 5):
+        for w in (None, ws):
+            J, G = tv_cost_gradient(system, man, x0bar, P0, w, segment=segment)
+            assert J == pytest.approx(J1, rel=1e-12)
+            for key, ref in G1.items():
+                np.testing.assert_allclose(G[key], ref, rtol=1e-12,
+                                           atol=1e-12 * np.max(np.abs(ref)),
+                                           err_msg=f"{key}, segment {segment}")
+
+
 def test_channel_never_measured_and_short_records():
     """A channel missing throughout (one pattern that is not the full one), N = 1 and 2."""
     system, man, x0bar, P0 = random_case(3, 3, 2, 1, 30, 6)
