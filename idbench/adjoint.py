@@ -59,8 +59,10 @@ and ∂J/∂x̄_0 = α_0, ∂J/∂P_0 = Π_0. The sums Σ2Π'T and ΣZ_kP_k (P_k
 are matrix products over chunks of CHUNK samples, the outer products one product per
 segment; the per-sample n×n products call BLAS dgemm directly.
 
-*Checkpointing.* The record is cut into segments of S = SEGMENT samples from its end (the
-first segment takes the remainder; records up to S samples are one segment). The forward
+*Checkpointing.* A record whose forward quantities fit in STORE_BUDGET (512 MiB: N up to
+≈ 140 000 samples for BO-105) is one segment, stored whole, nothing recomputed. A longer
+one is cut into segments of S = SEGMENT samples from its end (the first segment takes the
+remainder). The forward
 pass runs the filter segment by segment and keeps only (x_k, P_k, T_{k−1}) at each
 segment's first sample; the backward sweep, from the last segment to the first, reruns the
 same forward kernel from that checkpoint (the same arithmetic: J and the recomputed
@@ -69,12 +71,12 @@ and sweeps it back at once (the last segment's quantities are still there). S is
 of CHUNK, so the chunk sums are those of the one-segment sweep; G differs from it by the
 rounding of the per-segment outer products (~1e-15 relative). Each sample is filtered twice
 and swept back once: on BO-105 (n = 12, m = 11) about 1.3× the time of storing the whole
-record at N = 1e4 and 1e5, the same time per sample at 1e6 (where storing took 2.6× more,
-tools/adjoint_checkpoint.py); S from 1024 to 3072 samples within 3 % of each other, 4096
+record at N = 1e4 and 1e5 (hence the budget), the same time per sample at 1e6 (where
+storing took 2.6× more, tools/adjoint_checkpoint.py); S from 1024 to 3072 samples within 3 % of each other, 4096
 8 % slower at N = 1e6 (the buffer outgrows the cache), 2048 chosen.
-Memory: S(n² + mn + m² + 4n + 3m) doubles for the buffer (≈ 3.8 KB per sample, 7.8 MB for
-BO-105) and 2n² + n per segment for the checkpoints (≈ 1.2 B per sample of the record), on
-top of the record itself.
+Memory: S(n² + mn + m² + 4n + 3m) doubles for the buffer (≈ 3.8 KB per sample; S = N up
+to the budget, then 7.8 MB for BO-105) and 2n² + n per segment for the checkpoints
+(≈ 1.2 B per sample of the record), on top of the record itself.
 
 Covariance entries below TINY in magnitude (1e-200) are set to zero in both sweeps, so
 that states whose variance decays to nothing (noise-free lags; BO-105 with its proper P_0)
@@ -97,6 +99,7 @@ KEYS = ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")
 TINY = 1e-200          # covariance entries below this magnitude are flushed to zero
 CHUNK = 64             # samples per BLAS product in the time-varying backward sweep
 SEGMENT = 32 * CHUNK   # samples per checkpoint segment of the time-varying adjoint
+STORE_BUDGET = 512 * 2 ** 20   # bytes of stored forward quantities before checkpointing
 
 
 # -- helpers ------------------------------------------------------------------------------
@@ -589,11 +592,16 @@ def _padded_patterns(H, R, masks):
     return Hp, HpT, np.ascontiguousarray(Rp), pair
 
 
-def segment_length(N):
-    """Samples per checkpoint segment of the exact adjoint for a record of N samples: N
-    itself up to SEGMENT (one segment, nothing recomputed), else SEGMENT (a multiple of
-    CHUNK, so that the backward sweep's chunks are the one-segment sweep's)."""
-    return max(N, 1) if N <= SEGMENT else SEGMENT
+def segment_length(N, n, m):
+    """Samples per checkpoint segment of the exact adjoint for a record of N samples with n
+    states and m outputs: N itself (one segment, nothing recomputed) while the stored
+    forward quantities, N(n² + mn + m² + 4n + 3m) doubles, fit in STORE_BUDGET bytes or
+    N ≤ SEGMENT; else SEGMENT (a multiple of CHUNK, so that the backward sweep's chunks are
+    the one-segment sweep's)."""
+    per_sample = 8 * (n * n + m * n + m * m + 4 * n + 3 * m)
+    if N <= SEGMENT or N * per_sample <= STORE_BUDGET:
+        return max(N, 1)
+    return SEGMENT
 
 
 def tv_cost_gradient(system, maneuver, x0bar, P0, workspace=None, *, segment=None):
@@ -623,7 +631,7 @@ def tv_cost_gradient(system, maneuver, x0bar, P0, workspace=None, *, segment=Non
     x0bar = np.asarray(x0bar, dtype=float)
     GQG = sym(Gw @ Q @ Gw.T)
     PhiT = np.ascontiguousarray(Phi.T)
-    S = segment_length(N) if segment is None else int(segment)
+    S = segment_length(N, n, m) if segment is None else int(segment)
     nseg = max(1, -(-N // S))
     bounds = [0] + [N - (nseg - j) * S for j in range(1, nseg)] + [N]
     masked = not mask.all()
