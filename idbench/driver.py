@@ -210,9 +210,21 @@ class Objective:
         takes central differences of the gradient)."""
         return None
 
+    def hessian_guess(self, x):
+        """A curvature for the quasi-Newton H_0 (``initial_hessian=tangent``), cheaper than
+        the exact Hessian; None: the driver takes the exact one."""
+        return None
+
+    final_steps = False     # the final curvature is a better Newton matrix of the same cost
+
     def final_curvature(self, point):
         """The curvature that judges the answer and gives its CRB (default: the point's)."""
         return point.curvature
+
+    def final_gradient(self, point):
+        """The gradient of the cost whose curvature :meth:`final_curvature` is (default: the
+        point's): the judge's Newton step is final_curvature⁻¹ · final_gradient."""
+        return point.gradient
 
     # -- Gauss–Newton hooks (defaults: d = −M⁻¹g inside the bounds) -------------------
     def direction(self, point, lo, hi):
@@ -335,6 +347,7 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
     gradient_passes = _total(problem.passes) - before
     trace = [Iteration(0, point.cost, point.x[:p].copy(), point.gradient[:p].copy())]
     it, converged = 0, False
+    final = final_point = None       # the judge's curvature, once computed at a point
     message = f"reached max_iter = {max_iter}"
     d = safely(objective.direction, point, lo, hi)
     if d is None or not np.all(np.isfinite(d)):
@@ -378,6 +391,17 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
         done = stop != "optimal" or optimality(
             new.curvature, new.gradient, held_at_bounds(new.x, new.gradient, lo, hi))[1] \
             <= OPTIMAL_STEP
+        if done and stop == "optimal" and objective.final_steps:
+            final, final_point = objective.final_curvature(new), new
+            _, still, definite = optimality(final, new.gradient,
+                                            held_at_bounds(new.x, new.gradient, lo, hi))
+            if definite and still > OPTIMAL_STEP:
+                # the judge's (exact) curvature says not yet: one more step with it
+                new.curvature, done, final = final, False, None
+                d_new = safely(objective.direction, new, lo, hi)
+                if d_new is None or not np.all(np.isfinite(d_new)):
+                    point, message = new, "no step can be computed (curvature not finite)"
+                    break
         if stop != "optimal" or tol is not None:     # an explicit tol applies as well
             done = done and converged_by(point.cost, new.cost, tol,
                                          predicted=objective.stop_guard(new, d_new))
@@ -387,8 +411,10 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             break
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
-    final = objective.final_curvature(point)
-    converged, message, crb, opt = judge(converged, message, final, point.gradient,
+    if final is None or final_point is not point:
+        final = objective.final_curvature(point)
+    converged, message, crb, opt = judge(converged, message, final,
+                                         objective.final_gradient(point),
                                          objective.names,
                                          objective.curvature_label or "curvature", stop,
                                          held_at_bounds(point.x, point.gradient, lo, hi))
@@ -458,6 +484,10 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     x0 = objective.start()
     if initial_hessian == "differences":
         H0 = inverse_hessian_guess(exact_hessian(x0))
+    elif initial_hessian == "tangent":
+        with hessian_passes(problem):
+            guess = safely(objective.hessian_guess, x0)
+        H0 = inverse_hessian_guess(guess if guess is not None else exact_hessian(x0))
     bounds = objective.bounds()
     p = objective.p
 

@@ -291,14 +291,21 @@ def hessian_by_differences(gradient, theta, rel_step=1e-5, floor=1e-3):
     h_j = rel_step·max(|θ_j|, floor): relative to the parameter, so that a small one (a
     noise variance of 1e-5, say) is not stepped by its own size — which overstates the
     curvature of ½ln r + e²/2r several times and makes its CRB too small."""
-    p = theta.size
-    Hs = np.zeros((p, p))
-    for j in range(p):
-        h = rel_step * max(floor, abs(theta[j]))
-        e = np.zeros(p)
-        e[j] = h
-        Hs[:, j] = (gradient(theta + e) - gradient(theta - e)) / (2 * h)
+    Hs = hessian_columns(gradient, theta, range(theta.size), rel_step, floor)
     return 0.5 * (Hs + Hs.T)
+
+
+def hessian_columns(gradient, theta, columns, rel_step=1e-5, floor=1e-3):
+    """The columns ``columns`` of ∇²J by central differences of the exact gradient, steps
+    as :func:`hessian_by_differences` (2 gradient evaluations per column); (p, len)."""
+    columns = list(columns)
+    out = np.zeros((theta.size, len(columns)))
+    for c, j in enumerate(columns):
+        h = rel_step * max(floor, abs(theta[j]))
+        e = np.zeros(theta.size)
+        e[j] = h
+        out[:, c] = (gradient(theta + e) - gradient(theta - e)) / (2 * h)
+    return out
 
 
 def inverse_hessian_guess(hess):

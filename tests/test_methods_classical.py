@@ -334,6 +334,38 @@ def test_output_error_crb_is_the_gauss_newton_information_of_the_simulation():
     np.testing.assert_allclose(res.crb, np.sqrt(np.diag(np.linalg.inv(M))), rtol=1e-5)
 
 
+def test_output_error_optimality_uses_the_estimated_residual_covariance_throughout():
+    """The judge's remaining Newton step is the Gauss–Newton step of the simulation (it does
+    not depend on R's scale), measured in CRB units of R̂ = s·R: computed here from a dense
+    simulation and central differences, after one iteration (a sizeable step), and the same
+    with R × 100 in the model (R̂ and the step unchanged)."""
+    doc = oe_doc()
+    model, data = oe_case()
+    man = data.maneuvers[0]
+    res, _ = fit("output-error", model, data, max_iter=1)
+    doc["noise"]["R"] = {"diag": [2.0, 5.0]}
+    res100, _ = fit("output-error", model_from_dict(doc), data, max_iter=1)
+
+    def outputs(t):
+        s = model.system(t)
+        return simulate_outputs_dense(s.Phi, s.Gamma_u, s.H, s.D, man.u, model.x0)[man.mask]
+
+    th, step = res.estimates, 1e-6
+    Jac = np.column_stack([(outputs(th + step * e) - outputs(th - step * e)) / (2 * step)
+                           for e in np.eye(4)])
+    Rinv = np.tile(1.0 / np.diag(model.R), (man.N, 1))[man.mask]
+    nu = man.z[man.mask] - outputs(th)
+    M = Jac.T @ (Rinv[:, None] * Jac)
+    delta = np.linalg.solve(M, Jac.T @ (Rinv * nu))
+    s_hat = float(nu @ (Rinv * nu)) / nu.size
+    crb = np.sqrt(s_hat * np.diag(np.linalg.inv(M)))
+    expected = float(np.max(np.abs(delta) / crb))
+    assert expected > 1e-2                                   # a step left: the test bites
+    assert res.optimality == pytest.approx(expected, rel=1e-4)
+    np.testing.assert_allclose(res100.estimates, res.estimates, rtol=0, atol=1e-12)
+    assert res100.optimality == pytest.approx(res.optimality, rel=1e-6)
+
+
 def test_output_error_continuous_with_estimated_initial_state():
     """Continuous model (ZOH through expm, exact ∂Φ, ∂Γu by Fréchet derivatives) and x_0 as
     parameters, two maneuvers: the argmin of ½ΣνᵀR⁻¹ν over (θ, x_0) by scipy's

@@ -186,24 +186,38 @@ class OutputErrorObjective(Objective):
     def initial_states(self, point):
         return tuple(self.x0(point.x, j) for j in range(len(self.mans)))
 
-    def final_curvature(self, point):
-        """The CRB's information with the residual covariance estimated, not assumed: the
-        data part of M divided by s = 2J_data / Σ_j α_j m_j (R̂ = s·R, m_j the scalar
-        measurements): the model's R sets only the relative weights of the outputs."""
+    def _residual_scale(self, point):
+        """(s, prior part of ∇J, prior part of M) with s = 2J_data / Σ_j α_j m_j (R̂ = s·R,
+        m_j the scalar measurements); s None with ``crb=model`` or a zero residual."""
         pr = self.problem
-        if self.options.get("crb") == "model":
-            return point.curvature
-        Jx, _, Mx = self.x0_term(point.x)
-        M_prior = Mx.copy()
+        Jx, gx, Mx = self.x0_term(point.x)
+        Jp, gp = pr.prior_term(point.x[:self.p])
+        g_prior, M_prior = gx.copy(), Mx.copy()
+        g_prior[:self.p] += gp
         M_prior[:self.p, :self.p] += np.diag(pr.prior_weight)
         count = sum(a * float(np.count_nonzero(man.mask))
                     for man, a in zip(self.mans, self.alphas))
-        s = 2.0 * (point.cost - pr.prior_term(point.x[:self.p])[0] - Jx) / max(count, 1.0)
-        if not s > 0:
+        s = 2.0 * (point.cost - Jp - Jx) / max(count, 1.0)
+        if self.options.get("crb") == "model" or not s > 0:
+            s = None
+        return s, g_prior, M_prior
+
+    def final_curvature(self, point):
+        """The CRB's information with the residual covariance estimated, not assumed: the
+        data part of M divided by s (:meth:`_residual_scale`): the model's R sets only the
+        relative weights of the outputs."""
+        s, _, M_prior = self._residual_scale(point)
+        if s is None:
             return point.curvature
         self.note = (f"; CRB with the residual covariance estimated: R̂ = {s:.3g}·R (the "
                      "model's R sets the relative output weights)")
         return (point.curvature - M_prior) / s + M_prior
+
+    def final_gradient(self, point):
+        """The gradient of the same cost (data part divided by s), so that the judge's
+        Newton step is the iterations' one and only its CRB units carry R̂."""
+        s, g_prior, _ = self._residual_scale(point)
+        return point.gradient if s is None else (point.gradient - g_prior) / s + g_prior
 
 
 class OutputError(Method):

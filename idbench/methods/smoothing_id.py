@@ -20,7 +20,6 @@ import numpy as np
 
 from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
                             refuse_noise_parameters)
-from idbench.linalg import positive_definite
 from idbench.method import Method, Option
 
 
@@ -52,6 +51,23 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     return J, grad
 
 
+def newton_curvature(problem, theta, steady=False, block=None):
+    """(curvature, matrix) at θ for a Newton step or a quasi-Newton H_0: the tangent pass's
+    exact columns without the model matrices' second derivatives
+    (:func:`idbench.tangent.problem_hessian`, ``second=False``), and as the matrix that
+    Hessian where it is positive definite on the parameters ``block`` (a boolean mask;
+    None: all), else the Gauss–Newton matrix (a second sweep with its p columns only)."""
+    from idbench.linalg import positive_definite
+    from idbench.tangent import problem_hessian
+    cv = problem_hessian(problem, theta, steady, gauss_newton=False, second=False)
+    matrix = cv.hessian
+    sub = matrix if block is None else matrix[np.ix_(block, block)]
+    if not positive_definite(sub):
+        matrix = problem_hessian(problem, theta, steady, second=False,
+                                 exact=False).gauss_newton
+    return cv, matrix
+
+
 class SmoothingObjective(Objective):
     """J_T(θ) and its envelope-theorem gradient; x̂_0 of every maneuver kept with the point;
     with Newton steps also the exact Hessian (tangent pass) as the curvature."""
@@ -59,6 +75,7 @@ class SmoothingObjective(Objective):
     has_hessian = True
     hessian_label = "exact Hessian of J* (tangent pass)"
     curvature_label = "exact Hessian of J* (tangent pass)"
+    final_steps = True        # the exact Hessian: a step with it where the in-loop test passed
 
     def __init__(self, problem, options):
         super().__init__(problem, options)
@@ -82,16 +99,16 @@ class SmoothingObjective(Objective):
         parameter: a third of a Hessian's cost on BO-105 and 0.15 % of its norm), which
         :meth:`final_curvature` adds once at the answer — or, where that is not positive
         definite, the Gauss–Newton matrix (a second sweep with its p columns only)."""
-        from idbench.tangent import problem_hessian
         if self.curvature == "none" or not curvature:
             return self.trial(x)
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
-        cv = problem_hessian(self.problem, x, self.steady, gauss_newton=False, second=False)
-        matrix = cv.hessian
-        if not positive_definite(matrix):
-            matrix = problem_hessian(self.problem, x, self.steady, second=False,
-                                     exact=False).gauss_newton
+        cv, matrix = newton_curvature(self.problem, x, self.steady)
         return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
+
+    def hessian_guess(self, x):
+        """H_0's curvature (``initial_hessian=tangent``): the tangent pass's Hessian of J*
+        where positive definite, else its Gauss–Newton matrix."""
+        return newton_curvature(self.problem, np.asarray(x, dtype=float), self.steady)[1]
 
     def hessian(self, x):
         from idbench.tangent import problem_hessian
@@ -123,8 +140,10 @@ class SmoothingIdentification(Method):
                       "or from the final BFGS matrix (paper eq. 36; approximate, BFGS only)",
                       ("hessian", "bfgs")),
         "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
-                                  "(the paper) or the inverse of the exact Hessian at the "
-                                  "start", ("identity", "differences")),
+                                  "(the paper), the inverse of the exact Hessian at the start "
+                                  "(its diagonal where indefinite), or tangent: that Hessian "
+                                  "where positive definite, else the Gauss–Newton matrix",
+                                  ("identity", "differences", "tangent")),
     }
 
     def objective(self, problem, options):

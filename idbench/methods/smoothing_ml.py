@@ -16,7 +16,9 @@ matrices; in steady state one adjoint Lyapunov equation), pulled back to θ
 through the same matrix derivatives (idbench.likelihood). Noise covariances may hold
 parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exact too.
 
-Driver: the shared quasi-Newton (rank-two update, as smoothing-id); CRB from the Hessian
+Driver: the shared quasi-Newton (rank-two update, as smoothing-id) from H_0 = the inverse
+of the tangent pass's curvature of J* with the noise parameters' columns by differences
+(``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); CRB from the Hessian
 of the NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per
 maneuver, counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
 Passes: ``smoother`` += 1 per maneuver per evaluation (the log-determinant sweep rides
@@ -35,9 +37,7 @@ class LikelihoodObjective(Objective):
         super().__init__(problem, options)
         self.steady = options["steady_state"]
         h0 = options.get("initial_hessian", "auto")
-        if h0 == "auto":
-            h0 = "differences" if problem.model.noise_parameters else "identity"
-        self.initial_hessian = h0
+        self.initial_hessian = "tangent" if h0 == "auto" else h0
         # ½ Σ_j α_j m_j ln 2π (m_j scalar measurements) is left out of the reported cost, as
         # filter-error-ml and statsmodels-ml leave it out: all three report the same J
         self.constant = 0.5 * np.log(2 * np.pi) * sum(
@@ -63,6 +63,26 @@ class LikelihoodObjective(Objective):
 
     trial = evaluate
 
+    def hessian_guess(self, x):
+        """H_0's curvature (``initial_hessian=tangent``, docs/methods.md §7): the Hessian of
+        the NLL's data term J* from the tangent pass (§9; its Gauss–Newton matrix where that
+        is not positive definite) — the log-determinant's curvature is left to the rank-two
+        updates — with the rows and columns of the noise parameters, in which J* has no
+        minimum, from central differences of the exact gradient (2 passes per maneuver and
+        noise parameter)."""
+        from idbench.optimize import hessian_columns
+        from idbench.methods.smoothing_id import newton_curvature
+        x = np.asarray(x, dtype=float)
+        pr = self.problem
+        noise = np.isin(pr.model.names, pr.model.noise_parameters)
+        H = newton_curvature(pr, x, self.steady, block=~noise)[1].copy()
+        if noise.any():
+            cols = hessian_columns(lambda t: self.evaluate(t).gradient, x,
+                                   np.flatnonzero(noise))
+            H[:, noise] = cols
+            H[noise, :] = cols.T
+        return 0.5 * (H + H.T)
+
     def initial_states(self, point):
         return point.data
 
@@ -79,12 +99,11 @@ class SmoothingML(Method):
                       "differences of the exact gradient, or from the final BFGS matrix "
                       "(approximate)", ("hessian", "bfgs")),
         "initial_hessian": Option(str, "auto", "H_0 of the rank-two update: the identity, "
-                                  "or the inverse Hessian by central differences at the start "
-                                  "(2p passes); auto: that Hessian when the model has noise "
-                                  "parameters (variances orders of magnitude apart from the "
-                                  "system parameters: from the identity the search stalls or "
-                                  "runs a variance to 0), else the identity",
-                                  ("auto", "identity", "differences")),
+                                  "the inverse Hessian by central differences at the start "
+                                  "(2p passes), or tangent: the Hessian of J* from the tangent "
+                                  "pass, the noise parameters' columns by differences; auto "
+                                  "(default): tangent",
+                                  ("auto", "identity", "differences", "tangent")),
     }
 
     def objective(self, problem, options):

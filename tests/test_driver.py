@@ -1,0 +1,56 @@
+"""The Gauss–Newton / Newton driver on a quadratic whose answer is known in closed form:
+J(θ) = ½(θ − θ*)ᵀA(θ − θ*), minimum θ*, Hessian A, CRB sqrt(diag A⁻¹)."""
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+
+from idbench.driver import OPTIMAL_STEP, Objective, Point, gauss_newton
+
+A = np.array([[4.0, 1.0], [1.0, 3.0]])
+STAR = np.array([1.0, -2.0])
+
+
+class Quadratic(Objective):
+    """Steps with a curvature ``scale`` × A (a poor Newton matrix for scale ≠ 1: the
+    in-loop test measures the step in its units), judged by the exact A."""
+    curvature = "hessian"
+
+    def __init__(self, scale, final_steps):
+        model = SimpleNamespace(theta0=np.zeros(2), names=("a", "b"), p=2)
+        problem = SimpleNamespace(model=model, passes=Counter(),
+                                  bounds=lambda: (np.full(2, -np.inf), np.full(2, np.inf)))
+        super().__init__(problem, {})
+        self.scale, self.final_steps = scale, final_steps
+
+    def trial(self, x):
+        d = np.asarray(x.x if isinstance(x, Point) else x, float) - STAR
+        return Point(d + STAR, 0.5 * float(d @ A @ d))
+
+    def evaluate(self, x, curvature=True):
+        pt = self.trial(x)
+        return Point(pt.x, pt.cost, A @ (pt.x - STAR), self.scale * A)
+
+    def final_curvature(self, point):
+        return A
+
+
+def test_a_stop_the_exact_curvature_disputes_takes_one_more_step_with_it():
+    """With steps 1e-8 × a Newton step, the in-loop test (in the poor matrix's units) says
+    optimal after one iteration while the exact Hessian says the answer is far away: the
+    driver steps once with the exact Hessian (reaching θ* exactly) and then stops."""
+    run = gauss_newton(Quadratic(1e8, final_steps=True), 20, None, stop="optimal")
+    assert run.converged, run.message
+    np.testing.assert_allclose(run.x, STAR, rtol=0, atol=1e-12)
+    assert run.iterations == 2
+    np.testing.assert_allclose(run.crb, np.sqrt(np.diag(np.linalg.inv(A))), rtol=1e-12)
+    assert run.optimality <= OPTIMAL_STEP
+
+
+def test_without_final_steps_the_judge_still_says_not_optimal():
+    """An objective whose final curvature is not a Newton matrix of the cost (output-error's
+    rescaled information) does not step with it: the verdict is honest, not converged."""
+    run = gauss_newton(Quadratic(1e8, final_steps=False), 20, None, stop="optimal")
+    assert not run.converged
+    assert "not optimal" in run.message
+    assert run.optimality > 1.0
