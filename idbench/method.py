@@ -223,3 +223,40 @@ def get_method(name):
     if entry.cls is None:
         raise InputError("option", "--method", f"{name} is unavailable: {entry.reason}")
     return entry.cls()
+
+
+def _values(opt):
+    """An option's values for the docs, the default first."""
+    def show(v):
+        if v is None:
+            return "unset"
+        return '`""`' if v == "" else f"`{str(v).lower() if isinstance(v, bool) else v}`"
+    if opt.kind is bool:
+        others = [not opt.default]
+    elif opt.choices:
+        others = [c for c in opt.choices if c != opt.default]
+    else:
+        others = []
+        kind = {int: "an integer", float: "a number", str: "text"}[opt.kind]
+        return " \\| ".join([show(opt.default), kind]) if opt.default is not None else \
+            f"unset \\| {kind}"
+    return " \\| ".join(show(v) for v in [opt.default, *others])
+
+
+def options_table(names):
+    """The markdown table of docs/cli.md "Method options": the common options, then each
+    method's own, from their declarations (type, default first, choices, doc)."""
+    rows = ["| method | option | values (default first) | meaning |", "|---|---|---|---|"]
+
+    def add(label, options):
+        for i, (key, opt) in enumerate(options.items()):
+            doc = opt.doc.replace("|", "\\|").replace("*", "\\*")
+            rows.append(f"| {label if i == 0 else ''} | `{key}` | {_values(opt)} | {doc} |")
+    add("every method", COMMON_OPTIONS)
+    for name in names:
+        options = get_method(name).options
+        if options:
+            add(f"`{name}`", options)
+        else:
+            rows.append(f"| `{name}` | — | — | the common options only |")
+    return "\n".join(rows) + "\n"

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from idbench.cli import main
+from idbench.method import options_table
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "scalar"
 GOOD_MODEL = (EXAMPLE / "model.toml").read_text()
@@ -333,3 +334,17 @@ def test_readme_quick_start_shows_the_real_output(capsys):
         assert number.sub("#", want) == number.sub("#", got), (want, got)
         for a, b in zip(number.findall(want), number.findall(got)):
             assert float(a) == pytest.approx(float(b), rel=1e-9), (want, got)
+
+
+def test_the_documented_method_options_are_the_declared_ones():
+    """docs/cli.md's options table is the one generated from the methods' declarations
+    (names, defaults, choices, meanings): an option added or changed without the docs
+    fails here (regenerate with tools/options_table.py --write)."""
+    import importlib.util
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("options_table",
+                                                  root / "tools" / "options_table.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    text = (root / "docs" / "cli.md").read_text(encoding="utf-8")
+    assert tool.documented(text) == options_table(tool.METHODS)
