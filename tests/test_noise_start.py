@@ -1,7 +1,7 @@
 """The quasi-Newton start of smoothing-ml (docs/methods.md §2, §7): its default H_0
-(``initial_hessian=auto`` = ``tangent``: the Hessian of J* from the tangent pass, its
-Gauss–Newton matrix where indefinite, the noise parameters' rows and columns from central
-differences of the exact gradient) against dense oracles, and fits from ordinary starts
+(``initial_hessian=auto`` = ``tangent``: the Gauss–Newton matrix of J* from the tangent
+pass, the noise parameters' rows and columns from central differences of the exact
+gradient) against dense oracles, and fits from ordinary starts
 that reach the maximum of the likelihood filter-error-ml's exact filter — an independent
 implementation — finds. From H_0 = I these fits stopped short (a variance run towards 0,
 or max_iter; on the reduced BO-105 model 0.13 CRB short after 50 iterations)."""
@@ -12,8 +12,9 @@ from idbench.method import get_method
 from idbench.model import model_from_dict
 from idbench.problem import Problem
 from idbench.simulate import Scenario, find_scenario, fix_parameters
-from oracles import dense_loglik, dense_map
+from oracles import dense_loglik
 from test_em import DIAG, FREE, mimo_case
+from test_tangent import central, stacked
 
 
 @pytest.mark.parametrize("structure,N,seed", [(DIAG, 1000, 3), (FREE, 1000, 6)])
@@ -36,10 +37,11 @@ def _second_differences(f, x, i, j, rel=1e-4):
     return (f(x + ei + ej) - f(x + ei - ej) - f(x - ei + ej) + f(x - ei - ej)) / (4 * hi * hj)
 
 
-def test_tangent_start_is_the_hessian_of_j_star_with_the_noise_columns_of_the_nll():
-    """At the start of the diagonal-Q, R model (4 system, 4 noise parameters): the system
-    block is ∇²J* (dense least-squares J*, second differences), the noise rows and columns
-    are those of ∇²NLL (dense joint-Gaussian likelihood, second differences)."""
+def test_tangent_start_is_gauss_newton_of_j_star_with_the_noise_columns_of_the_nll():
+    """At the start of the diagonal-Q, R model (5 system, 4 noise parameters): the system
+    block is J*'s Gauss–Newton (variable-projection) matrix J_redᵀJ_red from the dense
+    stacked least-squares problem, the noise rows and columns those of ∇²NLL (dense
+    joint-Gaussian likelihood, second differences)."""
     model, data, _ = mimo_case(DIAG, 40, 2)
     man = data.maneuvers[0]
     z = np.where(man.mask, man.z, np.nan)
@@ -49,25 +51,32 @@ def test_tangent_start_is_the_hessian_of_j_star_with_the_noise_columns_of_the_nl
     x = model.theta0.copy()
     H = objective.hessian_guess(x)
 
-    def j_star(t):
-        return dense_map(model.system(t), man.u, z, model.x0, model.P0)[2]
+    A, b = stacked(model.system(x), man, model.x0, model.P0, False)
+    s_hat = np.linalg.lstsq(A, b, rcond=None)[0]
+    noise = np.isin(model.names, model.noise_parameters)
+    assert noise.sum() == 4 and (~noise).sum() == 5
+    sys_idx = np.flatnonzero(~noise)
+
+    def residual(t):                       # r(θ) at the fixed ŝ, system parameters only
+        full = x.copy()
+        full[sys_idx] = t
+        At, bt = stacked(model.system(full), man, model.x0, model.P0, False)
+        return At @ s_hat - bt
+
+    dr = central(residual, x[sys_idx], rel=1e-6)
+    Qm = np.linalg.qr(A)[0]
+    Jred = dr - Qm @ (Qm.T @ dr)
+    ref = np.full_like(H, np.nan)
+    ref[np.ix_(sys_idx, sys_idx)] = Jred.T @ Jred
 
     def nll(t):
         return dense_loglik(model.system(t), man.u, z, model.x0, model.P0)
 
-    noise = np.isin(model.names, model.noise_parameters)
-    assert noise.sum() == 4 and (~noise).sum() == 5
-    ref = np.empty_like(H)
     for i in range(x.size):
-        for j in range(x.size):
-            f = nll if noise[i] or noise[j] else j_star
-            ref[i, j] = _second_differences(f, x, i, j)
+        for j in np.flatnonzero(noise):
+            ref[i, j] = ref[j, i] = _second_differences(nll, x, i, j)
     scale = np.abs(ref).max()
     assert np.abs(H - ref).max() <= 1e-5 * scale
-    # the noise columns are not J*'s: J*'s Hessian there differs from the NLL's
-    jr = _second_differences(j_star, x, int(np.flatnonzero(noise)[0]),
-                             int(np.flatnonzero(noise)[0]))
-    assert abs(jr - ref[noise][:, noise][0, 0]) > 1e-2 * abs(ref[noise][:, noise][0, 0])
 
 
 def reduced_bo105():
@@ -99,7 +108,7 @@ def test_smoothing_ml_default_start_reaches_the_optimum_on_a_reduced_bo105():
 
 def test_smoothing_id_bfgs_from_the_tangent_start():
     """The paper's BFGS on J* with ``initial_hessian=tangent`` stops optimal within 25
-    iterations (6 measured) at Newton's answer (whose Hessian and optimum
+    iterations (5 measured) at Newton's answer (whose Hessian and optimum
     tests/test_tangent.py checks against dense oracles); from the identity the same fit
     needs more than twice as many (56 measured)."""
     model, data = reduced_bo105()

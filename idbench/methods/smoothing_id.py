@@ -51,21 +51,25 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     return J, grad
 
 
-def newton_curvature(problem, theta, steady=False, block=None):
-    """(curvature, matrix) at θ for a Newton step or a quasi-Newton H_0: the tangent pass's
-    exact columns without the model matrices' second derivatives
-    (:func:`idbench.tangent.problem_hessian`, ``second=False``), and as the matrix that
-    Hessian where it is positive definite on the parameters ``block`` (a boolean mask;
-    None: all), else the Gauss–Newton matrix (a second sweep with its p columns only)."""
+def newton_curvature(problem, theta, steady=False):
+    """(curvature, matrix) at θ for a Newton step: the tangent pass's exact columns without
+    the model matrices' second derivatives (:func:`idbench.tangent.problem_hessian`,
+    ``second=False``), and as the matrix that Hessian where it is positive definite, else
+    the Gauss–Newton matrix (a second sweep with its p columns only)."""
     from idbench.linalg import positive_definite
     from idbench.tangent import problem_hessian
     cv = problem_hessian(problem, theta, steady, gauss_newton=False, second=False)
     matrix = cv.hessian
-    sub = matrix if block is None else matrix[np.ix_(block, block)]
-    if not positive_definite(sub):
-        matrix = problem_hessian(problem, theta, steady, second=False,
-                                 exact=False).gauss_newton
+    if not positive_definite(matrix):
+        matrix = gauss_newton_matrix(problem, theta, steady)
     return cv, matrix
+
+
+def gauss_newton_matrix(problem, theta, steady=False):
+    """The Gauss–Newton (variable-projection) matrix of J_T from the tangent pass (its p
+    Gauss–Newton columns only; docs/methods.md §9): positive semi-definite at any θ."""
+    from idbench.tangent import problem_hessian
+    return problem_hessian(problem, theta, steady, second=False, exact=False).gauss_newton
 
 
 class SmoothingObjective(Objective):
@@ -106,9 +110,8 @@ class SmoothingObjective(Objective):
         return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
 
     def hessian_guess(self, x):
-        """H_0's curvature (``initial_hessian=tangent``): the tangent pass's Hessian of J*
-        where positive definite, else its Gauss–Newton matrix."""
-        return newton_curvature(self.problem, np.asarray(x, dtype=float), self.steady)[1]
+        """H_0's curvature (``initial_hessian=tangent``): the Gauss–Newton matrix of J*."""
+        return gauss_newton_matrix(self.problem, np.asarray(x, dtype=float), self.steady)
 
     def hessian(self, x):
         from idbench.tangent import problem_hessian
@@ -141,8 +144,8 @@ class SmoothingIdentification(Method):
                       ("hessian", "bfgs")),
         "initial_hessian": Option(str, "identity", "H_0 of the rank-two update: the identity "
                                   "(the paper), the inverse of the exact Hessian at the start "
-                                  "(its diagonal where indefinite), or tangent: that Hessian "
-                                  "where positive definite, else the Gauss–Newton matrix",
+                                  "(its diagonal where indefinite), or tangent: the inverse "
+                                  "Gauss–Newton matrix of J* at the start (tangent pass)",
                                   ("identity", "differences", "tangent")),
     }
 

@@ -17,7 +17,7 @@ through the same matrix derivatives (idbench.likelihood). Noise covariances may 
 parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exact too.
 
 Driver: the shared quasi-Newton (rank-two update, as smoothing-id) from H_0 = the inverse
-of the tangent pass's curvature of J* with the noise parameters' columns by differences
+Gauss–Newton matrix of J* (tangent pass) with the noise parameters' columns by differences
 (``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); CRB from the Hessian
 of the NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per
 maneuver, counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
@@ -64,18 +64,17 @@ class LikelihoodObjective(Objective):
     trial = evaluate
 
     def hessian_guess(self, x):
-        """H_0's curvature (``initial_hessian=tangent``, docs/methods.md §7): the Hessian of
-        the NLL's data term J* from the tangent pass (§9; its Gauss–Newton matrix where that
-        is not positive definite) — the log-determinant's curvature is left to the rank-two
-        updates — with the rows and columns of the noise parameters, in which J* has no
-        minimum, from central differences of the exact gradient (2 passes per maneuver and
-        noise parameter)."""
+        """H_0's curvature (``initial_hessian=tangent``, docs/methods.md §7): the
+        Gauss–Newton matrix of the NLL's data term J* from the tangent pass (§9) — the
+        log-determinant's curvature is left to the rank-two updates — with the rows and
+        columns of the noise parameters, in which J* has no minimum, from central
+        differences of the exact gradient (2 passes per maneuver and noise parameter)."""
+        from idbench.methods.smoothing_id import gauss_newton_matrix
         from idbench.optimize import hessian_columns
-        from idbench.methods.smoothing_id import newton_curvature
         x = np.asarray(x, dtype=float)
         pr = self.problem
         noise = np.isin(pr.model.names, pr.model.noise_parameters)
-        H = newton_curvature(pr, x, self.steady, block=~noise)[1].copy()
+        H = gauss_newton_matrix(pr, x, self.steady).copy()
         if noise.any():
             cols = hessian_columns(lambda t: self.evaluate(t).gradient, x,
                                    np.flatnonzero(noise))
@@ -100,9 +99,9 @@ class SmoothingML(Method):
                       "(approximate)", ("hessian", "bfgs")),
         "initial_hessian": Option(str, "auto", "H_0 of the rank-two update: the identity, "
                                   "the inverse Hessian by central differences at the start "
-                                  "(2p passes), or tangent: the Hessian of J* from the tangent "
-                                  "pass, the noise parameters' columns by differences; auto "
-                                  "(default): tangent",
+                                  "(2p passes), or tangent: the Gauss–Newton matrix of J* "
+                                  "(tangent pass), the noise parameters' columns by "
+                                  "differences; auto (default): tangent",
                                   ("auto", "identity", "differences", "tangent")),
     }
 
