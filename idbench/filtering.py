@@ -34,6 +34,7 @@ from numba import njit
 from .kernels import cholesky_inplace as _chol
 from .kernels import covariance_predict, joseph_update
 from .linalg import sym
+from .smoother import Workspace
 from scipy.linalg import (LinAlgError, cho_factor, cho_solve, lu_factor, lu_solve,
                           solve_discrete_are, solve_discrete_lyapunov, solve_triangular)
 
@@ -1017,19 +1018,6 @@ def _groups(pat):
             for q in np.flatnonzero(np.bincount(pat + 1))]
 
 
-class _Buffers:
-    """Work arrays reused across chunks (one per name and shape)."""
-
-    def __init__(self):
-        self._held = {}
-
-    def __call__(self, name, shape):
-        a = self._held.get(name)
-        if a is None or a.shape != shape:
-            a = self._held[name] = np.empty(shape)
-        return a
-
-
 def steady_sensitivity_chunks(system, K, dK, masks, pat, mask, jac, u, xbar, xhat, nu, dX0,
                               chunk):
     """The steady sensitivity filter of all p parameters (:func:`stacked_recursion`) over
@@ -1061,7 +1049,7 @@ def steady_sensitivity_chunks(system, K, dK, masks, pat, mask, jac, u, xbar, xha
         X[np.abs(X) < TINY] = 0.0                          # subnormals (see _flush)
     pidx = np.where(pat < 0, npat, pat)
     dX = np.array(dX0, dtype=float, order="C")
-    buf = _Buffers()
+    buf = Workspace().take          # work arrays reused across chunks
     for k0 in range(0, N, chunk):
         k1 = min(N, k0 + chunk)
         B = k1 - k0
@@ -1150,7 +1138,7 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
     w2 = m * (m + 1) // 2
     mats = [np.array(getattr(s, k), dtype=float, order="C")
             for k in ("Phi", "Gamma_u", "Gamma_w", "H", "D", "Q", "R")]
-    buf = _Buffers()
+    buf = Workspace().take          # work arrays reused across chunks
     g = np.zeros(p)
     M = np.zeros((p, p)) if want_info else None
 
