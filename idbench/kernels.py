@@ -223,9 +223,9 @@ def covariance_predict(Phi, P, GQG, T, out):
 
 @njit(cache=True)
 def riccati_converged(S, Sprev, tol, check, have_prev):
-    """The freezing test of every backward Riccati recursion (the smoother's, the
-    log-determinant's, the tangent pass's): on a sample where it may freeze (``check``: all
-    outputs measured, freezing allowed), has S_{k|k} changed by at most tol·max|S| since the
+    """The freezing test of the backward Riccati recursions (:func:`backward_information`,
+    :func:`backward_filter`): on a sample where it may freeze (``check``: all outputs
+    measured, freezing allowed), has S_{k|k} changed by at most tol·max|S| since the
     previous such sample? Sprev takes S. Returns (converged, have_prev)."""
     if not check:
         return False, False
@@ -831,7 +831,8 @@ def _add_increment(L, D, p, z, u, k, e, y):
 
 
 @njit(cache=True)
-def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk, piv=None):
+def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk, piv=None,
+                    Sk=None):
     """Backward information filter of docs/methods.md §2, time-invariant matrices, k = N−1 … 0.
 
     Exact steps as :func:`_exact_downdate`, gains in KB[slot[k]], w_B(k) in wB[slot[k]];
@@ -853,7 +854,8 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk,
     ``info`` :class:`Information`, ``rec`` :class:`Record`; filled: ``gains``
     :class:`Gains` (wB by slot), ``rows`` :class:`Rows`, ``maps`` :class:`FrozenMaps` and,
     when given (the exact likelihood; None compiles without it), ``piv`` :class:`Pivots`
-    (M_k is the step's own work matrix, C_k⁻¹ comes from the solve for K_B).
+    (M_k is the step's own work matrix, C_k⁻¹ comes from the solve for K_B) and, likewise
+    optional (the tangent pass), ``Sk`` (room, n, n) ← S_{k|k} of each exact step by slot.
     """
     Phi, Gu, Gw, Qinv = dyn.Phi, dyn.Gamma_u, dyn.Gamma_w, dyn.Qinv
     W, L, D, pat, full = info.W, info.L, info.D, info.pat, info.full
@@ -976,6 +978,8 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk,
         first = converged and not have_maps
         if first:
             Sinf[:, :] = S
+        if Sk is not None:
+            Sk[sl, :, :] = S
         if piv is None:
             if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
                                    Kwc if first else nokw, SG, C, M, T, v, yp, gy):

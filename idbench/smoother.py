@@ -22,8 +22,8 @@ class Smoothed:
     λ_k = ∇V_k(x̂_k); r (N, m) weighted residuals R⁻¹ν̂_k (0 where missing); cost J*.
     The time-invariant engine also leaves ``G`` = Σ_k [λ_{k+1}; r_k][x̂_k; u_k; ŵ_k]ᵀ, whose
     blocks are every gradient matrix for the input ``u`` (:func:`gradient_matrices`).
-    ``backward``: the :class:`BackwardPass` when its pivots were asked for (the exact
-    likelihood, idbench.likelihood).
+    ``backward``: the :class:`BackwardPass` when its pivots or S_{k|k} were asked for (the
+    exact likelihood, idbench.likelihood; the tangent pass, idbench.tangent).
     """
     x: np.ndarray
     w: np.ndarray
@@ -72,7 +72,7 @@ def _spd_inverse_cached(raw, n):
 
 
 def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspace=None,
-           pivots=False):
+           pivots=False, store_S=False):
     """Backward information filter + forward smoother of docs/methods.md §2 on one maneuver.
 
     ``P0inv`` None is a diffuse prior; ``x0_known`` fixes x̂_0 = x̄_0 (P_0 = 0). ``steady``
@@ -80,7 +80,8 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspa
     :func:`backward_pass`): the same result to ~1e-13, at O(n²) per sample on long records.
     ``workspace``: a :class:`Workspace` whose arrays the result may occupy (see there).
     ``pivots``: also keep what the log-determinant needs (:func:`backward_pass`), in the
-    result's ``backward``.
+    result's ``backward``; ``store_S`` that and S_{k|k} of every exact step (the tangent
+    pass's gains).
     """
     pat, masks = maneuver.patterns
     W, L, Rt = pattern_matrices(system.H, system.R, masks)
@@ -89,7 +90,7 @@ def smooth(system, maneuver, x0bar, P0inv, steady=False, x0_known=False, workspa
                          system.D, system.Q, W, L, Rt, pat, maneuver.u, maneuver.z,
                          x0bar, P0inv, steady=steady, x0_known=x0_known,
                          full=int(full[0]) if full.size else -2, workspace=workspace,
-                         pivots=pivots)
+                         pivots=pivots, store_S=store_S)
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class BackwardPass:
     (``Sinf``) or stored (anchors of λ), ``Kwc`` is the frozen map K_w = C⁻¹Γwᵀ
     (w_B(k) = K_w y_{k+1|k+1}), ``frozen`` whether any sample froze, ``pivots`` the
     exact steps' M_k, C_k⁻¹, ln|C_k| (:class:`kernels.Pivots`, trimmed to the steps used)
-    when asked for.
+    and ``Sk`` their S_{k|k} (by slot) when asked for.
     """
     S0: np.ndarray
     y0: np.ndarray
@@ -120,6 +121,7 @@ class BackwardPass:
     Q: np.ndarray | None = None
     frozen: bool = False
     pivots: Pivots | None = None
+    Sk: np.ndarray | None = None
 
     @property
     def exact_steps(self):
@@ -162,7 +164,7 @@ SHORT_RECORD = 128      # up to this length the plain loop kernels are faster (n
 
 
 def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, workspace=None,
-                  pivots=False):
+                  pivots=False, store_S=False):
     """Backward information filter on raw arrays; Φ may be time varying, (N-1, n, n).
 
     ``steady``: freeze the gains once the backward Riccati recursion has converged (to
@@ -174,10 +176,13 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
     the record; short records and time-varying Φ(k): :func:`kernels.backward_information`.
     ``pivots`` (time-invariant Φ, any length): :func:`kernels.backward_filter` also stores
     M_k, C_k⁻¹ and ln|C_k| of every exact step for the log-determinant (docs/methods.md §7),
-    in arrays lent by ``workspace``.
+    in arrays lent by ``workspace``; ``store_S`` (implies ``pivots``) S_{k|k} of every exact
+    step as well, so that the tangent pass (docs/methods.md §9) takes all its gains from
+    this one Riccati recursion.
     """
     N = z.shape[0]
     n, q = Phis.shape[1], Gw.shape[1]
+    pivots = pivots or store_S
     Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
     steps = max(N - 1, 0)
     slot = np.full(steps, -1, dtype=np.int64)
@@ -203,9 +208,10 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
         wB = np.empty((room, q))
         Sck = np.empty(((room + 1) // ANCHOR_EVERY + 2, n, n))
         piv = _pivots(workspace, room, n, q) if pivots else None
+        Sk = _take(workspace, "S_kk", (room, n, n)) if store_S else None
         used, nck, frozen = kernels.backward_filter(
             dyn, info, rec, Gains(KB, wB, slot, KBc, Kwc), Rows(Y, srow, Sck, S0), maps,
-            FREEZE_TOL if steady else 0.0, ANCHOR_EVERY, CHUNK, piv)
+            FREEZE_TOL if steady else 0.0, ANCHOR_EVERY, CHUNK, piv, Sk)
         if used == -2:
             raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
         if used >= 0:
@@ -213,7 +219,8 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
                                 Y=Y, srow=srow, Sck=Sck[:nck], Sinf=Sinf, Kwc=Kwc, Q=Q,
                                 frozen=bool(frozen),
                                 pivots=Pivots(piv.M[:used], piv.Ci[:used], piv.ld[:used],
-                                              piv.first) if pivots else None)
+                                              piv.first) if pivots else None,
+                                Sk=Sk[:used] if store_S else None)
         room = steps  # slow convergence or many gaps: keep every exact step
 
 
@@ -312,15 +319,15 @@ def _forward_pass_tv(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0i
 
 
 def smooth_arrays(Phis, Gu, Gw, Hs, D, Q, W, L, Rt, pat, u, z, x0bar, P0inv, steady=False,
-                  x0_known=False, full=-2, workspace=None, pivots=False):
+                  x0_known=False, full=-2, workspace=None, pivots=False, store_S=False):
     """:func:`smooth` on raw arrays; Φ and H may be time varying (the augmented smoother).
     ``full`` is the index of the all-outputs pattern (−2: none; nothing freezes)."""
     bp = backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=steady,
-                       workspace=workspace, pivots=pivots)
+                       workspace=workspace, pivots=pivots, store_S=store_S)
     x0 = initial_state(bp, x0bar, P0inv, x0_known)
     sm = forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0,
                       x0bar=x0bar, P0inv=None if x0_known else P0inv, workspace=workspace)
-    return replace(sm, backward=bp) if pivots else sm
+    return replace(sm, backward=bp) if pivots or store_S else sm
 
 
 def gradient_matrices(sm, u):

@@ -27,14 +27,16 @@ Gauss–Newton matrix J_redᵀJ_red, J_red = (I − A(AᵀA)⁻¹Aᵀ)∂_θr (t
 min ½‖Aδs + ∂_θr dθ‖², positive semi-definite): the sweep carries 2p columns, [exact |
 Gauss–Newton]. ∂x̂/∂θ, ∂ŵ/∂θ come from one forward pass over the stored Y when asked for.
 
-Cost: one Riccati recursion (the smoother's, with its steady-state freezing rule; its gains
-are stored per exact step or shared once frozen) and one backward sweep whose only
-sequential part is Y_k = Y_{k+1}T_kᵀ + B_k, T_k = Φᵀ(I − ΓwK_B)ᵀ — one (p × n)(n × n + q)
-product per sample; the right-hand sides B_k (from the nominal signals and the jacobians,
-premultiplied by the frozen gains), the whitened innovations and every sum over time are
-matrix products over chunks of the record (BLAS 3). Memory O(chunk·p·n) besides the
-Riccati's stored gains (S, C⁻¹, K_BΦ, [Tᵀ | ΓwL] per exact step, one set for all frozen
-steps) and N·p·n for the tangents when asked for.
+Cost: one Riccati recursion, the smoother's own (:func:`idbench.smoother.backward_pass`
+with ``store_S``, its steady-state freezing rule included: K_B, S_{k|k} and C_k⁻¹ stored
+per exact step, one set for all frozen steps), from which K_BΦ, T_k = Φᵀ(I − ΓwK_B)ᵀ and
+ΓwL_k (C_k⁻¹ = L_kL_kᵀ) follow batched over the stored steps, outside any loop; then
+one backward sweep whose only sequential part is Y_k = Y_{k+1}T_kᵀ + B_k — one
+(p × n)(n × n + q) product per sample; the right-hand sides B_k (from the nominal signals
+and the jacobians, premultiplied by the frozen gains), the whitened innovations and every
+sum over time are matrix products over chunks of the record (BLAS 3). Memory O(chunk·p·n)
+besides the stored gains (the smoother's K_B, S, C⁻¹, M_k and K_BΦ, [Tᵀ | ΓwL] per exact
+step) and N·p·n for the tangents when asked for.
 
 The second derivatives of the model matrices (:func:`second_term`) are exact: expression
 Hessians of the parse trees and, in continuous time, the second Fréchet derivative of the
@@ -50,9 +52,7 @@ from scipy.linalg import cho_factor, cho_solve, expm_frechet
 
 from .expr import affine_form
 from .linalg import expm_frechet_many, positive_definite
-from .kernels import cholesky_inplace, cholesky_solve_inplace, riccati_converged
-from .smoother import (FREEZE_TOL, STEADY_ROOM, gradient_matrices, pattern_matrices,
-                       smooth)
+from .smoother import gradient_matrices, pattern_matrices, smooth
 
 CHUNK = 256                 # samples per block of matrix products
 MANY_PATTERNS = 32          # more measurement patterns: Σ E R̃ Eᵀ by chunks, not by pattern
@@ -60,125 +60,6 @@ MATS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 
 
 # -- compiled loops --------------------------------------------------------------------
-
-@njit(cache=True)
-def _gains(Phi, Gw, Qinv, W, pat, full, tol, S_st, Ci_st, KBPhi_st, TG_st, sslot):
-    """Backward Riccati recursion of the information filter (the smoother's), k = N−1 … 0,
-    storing per slot the gains of transition k−1:
-
-        S = S_{k|k},  C = Q⁻¹ + ΓwᵀSΓw,  C⁻¹,  K_B = C⁻¹ΓwᵀS,  K_BΦ,  T = Φᵀ(I − ΓwK_B)ᵀ,
-        S_{k−1|k} = T S Φ,
-
-    Tᵀ into the first n columns of ``TG_st``.
-
-    ``sslot[k]`` is the slot of S_{k|k}; transition k uses the slot of sample k+1. With
-    ``tol`` > 0 the gains freeze as in :func:`idbench.kernels.backward_information` (two
-    fully measured samples whose S differ by less than tol·max|S|); frozen samples share
-    slot 0 until a sample not fully measured. Returns the slots used, −1 out of room."""
-    N, n, q = pat.shape[0], Phi.shape[0], Gw.shape[1]
-    room = S_st.shape[0]
-    S = np.zeros((n, n))
-    Sprev = np.zeros((n, n))
-    Sfrz_pred = np.zeros((n, n))
-    SG = np.zeros((n, q))
-    C = np.zeros((q, q))
-    Ci = np.zeros((q, q))
-    TS = np.zeros((n, n))
-    KB = np.zeros((q, n))
-    frozen = False
-    have_prev = False
-    used = 1
-    for k in range(N - 1, -1, -1):
-        p = pat[k]
-        if frozen and p != full:
-            frozen = False
-            have_prev = False
-            S[:, :] = Sfrz_pred
-        if frozen:
-            sslot[k] = 0
-            continue
-        if p >= 0:
-            for i in range(n):
-                for j in range(n):
-                    S[i, j] += W[p, i, j]
-        if used >= room:
-            return -1
-        sl = used
-        used += 1
-        S_st[sl] = S
-        sslot[k] = sl
-        if k == 0:
-            break
-        for i in range(n):
-            for a in range(q):
-                s = 0.0
-                for j in range(n):
-                    s += S[i, j] * Gw[j, a]
-                SG[i, a] = s
-        for a in range(q):
-            for b in range(q):
-                s = Qinv[a, b]
-                for j in range(n):
-                    s += Gw[j, a] * SG[j, b]
-                C[a, b] = s
-        if q > 0:
-            if not cholesky_inplace(C, q):
-                return -2
-            for a in range(q):
-                for b in range(q):
-                    Ci[a, b] = 1.0 if a == b else 0.0
-            cholesky_solve_inplace(C, q, Ci)
-            for a in range(q):
-                for b in range(a):
-                    s = 0.5 * (Ci[a, b] + Ci[b, a])
-                    Ci[a, b] = s
-                    Ci[b, a] = s
-        Ci_st[sl] = Ci
-        for a in range(q):                      # K_B = C⁻¹(SΓw)ᵀ
-            for j in range(n):
-                s = 0.0
-                for b in range(q):
-                    s += Ci[a, b] * SG[j, b]
-                KB[a, j] = s
-        for a in range(q):
-            for j in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += KB[a, l] * Phi[l, j]
-                KBPhi_st[sl, a, j] = s
-        for i in range(n):                      # T = Φᵀ − (K_BΦ)ᵀΓwᵀ
-            for j in range(n):
-                s = Phi[j, i]
-                for a in range(q):
-                    s -= KBPhi_st[sl, a, i] * Gw[j, a]
-                TG_st[sl, j, i] = s
-        converged, have_prev = riccati_converged(S, Sprev, tol, tol > 0.0 and p == full,
-                                                 have_prev)
-        if converged:
-            S_st[0] = S_st[sl]
-            Ci_st[0] = Ci_st[sl]
-            KBPhi_st[0] = KBPhi_st[sl]
-            TG_st[0] = TG_st[sl]
-        for i in range(n):                      # S_{k−1|k} = T S Φ, symmetrized
-            for j in range(n):
-                s = 0.0
-                for l in range(n):
-                    s += TG_st[sl, l, i] * S[l, j]
-                TS[i, j] = s
-        for i in range(n):
-            for j in range(i, n):
-                s = 0.0
-                for l in range(n):
-                    s += TS[i, l] * Phi[l, j]
-                S[i, j] = s
-        for i in range(n):
-            for j in range(i):
-                S[i, j] = S[j, i]
-        if converged:
-            Sfrz_pred[:, :] = S
-            frozen = True
-    return used
-
 
 @njit(cache=True)
 def _chain_backward(M, slots, add, badd, out, wb):
@@ -261,50 +142,49 @@ def _pull(jac, G):
 
 
 class _Gains:
-    """The stored Riccati quantities by slot, arranged for the row-vector sweeps."""
+    """The smoother's Riccati quantities by slot, arranged for the row-vector sweeps.
 
-    def __init__(self, system, W, pat, full, steady):
-        Phi, Gw = system.Phi, system.Gamma_w
-        n, q, N = Phi.shape[0], Gw.shape[1], pat.shape[0]
-        Qinv = (cho_solve(cho_factor(system.Q), np.eye(q)) if q else np.zeros((0, 0)))
-        Qinv = 0.5 * (Qinv + Qinv.T)
-        tol = FREEZE_TOL if steady else 0.0
-        room = min(N + 1, STEADY_ROOM) if steady else N + 1
-        while True:
-            S = np.zeros((room, n, n))
-            Ci = np.zeros((room, q, q))
-            KBPhi = np.zeros((room, q, n))
-            TG = np.zeros((room, n, n + q))
-            sslot = np.zeros(N, dtype=np.int64)
-            used = _gains(Phi, Gw, Qinv, W, pat, full, tol, S, Ci, KBPhi, TG, sslot)
-            if used == -2:
-                raise np.linalg.LinAlgError("Q⁻¹ + ΓwᵀSΓw not positive definite")
-            if used >= 0:
-                break
-            room = N + 1
-        S, Ci, KBPhi, TG = S[:used], Ci[:used], KBPhi[:used], TG[:used]
-        self.S, self.Ci, self.KBPhi = S, Ci, KBPhi
-        safe = Ci.copy()
-        safe[~np.any(Ci.reshape(used, -1), axis=1)] = np.eye(q)      # unused slot 0
-        self.Lc = np.linalg.cholesky(safe) if q else safe            # C⁻¹ = L Lᵀ
-        TG[:, :, n:] = np.matmul(Gw, self.Lc)                        # [T_kᵀ | ΓwL_k]
+    From its backward pass (:func:`idbench.smoother.backward_pass` with ``store_S``: K_B,
+    S_{k|k}, C_k⁻¹ of every exact step) — transition k uses the slot of its exact step, a
+    frozen transition the slot of the step whose gains froze (the smoother's own frozen
+    gains, reused after every re-convergence) — and, per slot, by batched products
+    outside any loop (docs/methods.md §9):
+
+        S = S_{k+1|k+1},  C⁻¹ = LLᵀ,  K_BΦ,  [Tᵀ | ΓwL],  Tᵀ = (I − ΓwK_B)Φ.
+
+    ``tslot[k]`` the slot of transition k (the last sample, without one, repeats k = N−2);
+    ``S0`` = S_{0|0}."""
+
+    def __init__(self, bp, Phi, Gw):
+        n, q = Phi.shape[0], Gw.shape[1]
+        KB, S, Ci = bp.KB, bp.Sk, bp.pivots.Ci
+        used = KB.shape[0]
+        if used == 0:                    # one sample, no transition: one idle slot
+            KB, S, Ci = np.zeros((1, q, n)), np.zeros((1, n, n)), np.eye(q)[None]
+            used = 1
+        self.S, self.Ci, self.KB = S, Ci, KB
+        self.KBPhi = (KB.reshape(used * q, n) @ Phi).reshape(used, q, n)
+        self.Lc = np.linalg.cholesky(Ci) if q else Ci                # C⁻¹ = L Lᵀ
+        TG = np.empty((used, n, n + q))
+        TG[:, :, :n] = Phi - np.tensordot(Gw, self.KBPhi, axes=([1], [1])).transpose(1, 0, 2)
+        TG[:, :, n:] = np.tensordot(Gw, self.Lc, axes=([1], [1])).transpose(1, 0, 2)
         self.TG = TG
         self.Tt = TG[:, :, :n]
         self.Gw = Gw
-        self.sslot = sslot
-        tsl = np.empty(N, dtype=np.int64)                            # transition k: S_{k+1}
-        tsl[:-1] = sslot[1:]
-        tsl[-1] = sslot[-1]
+        N = bp.slot.shape[0] + 1
+        tsl = np.zeros(N, dtype=np.int64)
+        tsl[:-1] = np.where(bp.slot >= 0, bp.slot, bp.pivots.first[0])
+        if N > 1:
+            tsl[-1] = tsl[-2]
         self.tslot = tsl
-        self.S0 = S[sslot[0]]
+        self.S0 = bp.S0
 
     def forward_maps(self):
         """T, (K_BΦ)ᵀ, K_Bᵀ = SΓwC⁻¹, (C⁻¹Γwᵀ)ᵀ by slot: what the forward pass needs."""
         tr = (0, 2, 1)
-        Kwt = np.matmul(self.Gw, self.Ci)
         return (np.ascontiguousarray(self.Tt.transpose(tr)),
                 np.ascontiguousarray(self.KBPhi.transpose(tr)),
-                np.ascontiguousarray(np.matmul(self.S, Kwt)), Kwt)
+                np.ascontiguousarray(self.KB.transpose(tr)), np.matmul(self.Gw, self.Ci))
 
 
 def hessian(system, jacobians, maneuver, x0bar, P0inv, x0_known=False, steady=False,
@@ -318,26 +198,26 @@ def hessian(system, jacobians, maneuver, x0bar, P0inv, x0_known=False, steady=Fa
     (half the columns each; None in the result). ``tangents`` (with ``exact``): also return
     ∂x̂/∂θ and ∂ŵ/∂θ (one forward sweep more). x̄_0, P_0⁻¹ (None: diffuse), ``x0_known``
     and ``steady`` as :func:`idbench.smoother.smooth`; no prior on θ here
-    (:func:`dataset_hessian` adds it). Cost: one smoother pass, one Riccati recursion and
-    one backward sweep with p (2p) columns (docs/methods.md §9). Returns a
-    :class:`Curvature`.
+    (:func:`dataset_hessian` adds it). Cost: one smoother pass (whose Riccati recursion
+    gives every gain of the sweep) and one backward sweep with p (2p) columns
+    (docs/methods.md §9). Returns a :class:`Curvature`.
     """
-    sm = smooth(system, maneuver, x0bar, P0inv, steady=steady, x0_known=x0_known)
+    sm = smooth(system, maneuver, x0bar, P0inv, steady=steady, x0_known=x0_known,
+                store_S=True)
     G = gradient_matrices(sm, maneuver.u)
     jac = {k: np.asarray(jacobians[k], dtype=float) for k in MATS}
     grad = _pull(jac, G)
     if tangents and not exact:
         raise ValueError("the tangents come with the exact columns")
-    Hs, GN, dx, dw = _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady,
-                            gauss_newton, tangents, exact)
+    Hs, GN, dx, dw = _sweep(system, jac, maneuver, sm, P0inv, x0_known, gauss_newton,
+                            tangents, exact)
     if second is not None and exact:
         S2 = second(G)
         Hs = Hs + 0.5 * (S2 + S2.T)
     return Curvature(float(sm.cost), grad, Hs, GN, G, dx, dw, (sm.x[0].copy(),))
 
 
-def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tangents,
-           exact=True):
+def _sweep(system, jac, maneuver, sm, P0inv, x0_known, gauss_newton, tangents, exact=True):
     """The tangent problems' backward sweep and the value of the second variation
     (module docstring): H = Π_0 − Y_0(S_0 + P_0⁻¹)⁻¹Y_0ᵀ, accumulated as
 
@@ -358,9 +238,8 @@ def _sweep(system, jac, maneuver, sm, P0inv, x0_known, steady, gauss_newton, tan
     P = groups * p
     nz = n + nu + q
     pat, masks = maneuver.patterns
-    W, _, Rt = pattern_matrices(H, system.R, masks)
-    fullp = np.flatnonzero(masks.all(axis=1))
-    gains = _Gains(system, W, pat, int(fullp[0]) if fullp.size else -2, steady)
+    Rt = pattern_matrices(H, system.R, masks)[2]
+    gains = _Gains(sm.backward, Phi, Gw)          # the smoother's gains (one Riccati)
     # R̃_p and R̃_pH by pattern, with a zero slot (the last) for samples without data
     Rz = np.concatenate([Rt, np.zeros((1, m, m))])
     RH = np.matmul(Rz, H)

@@ -210,11 +210,10 @@ def test_steady_state_sweep_with_frozen_gains(monkeypatch, many):
     close(gn_only.gauss_newton, exact.gauss_newton, 1e-10)     # frozen fast path too
     close(steady.hessian, fd_hessian(problem, theta, steady=True))
     system = model.system(theta)
-    pat, masks = man.patterns
-    from idbench.smoother import pattern_matrices
-    W = pattern_matrices(system.H, system.R, masks)[0]
-    gains = tangent._Gains(system, W, pat, int(np.flatnonzero(masks.all(axis=1))[0]), True)
-    assert np.count_nonzero(gains.sslot == 0) > 300      # most samples share frozen gains
+    bp = smooth(system, man, problem.x0bar, problem.P0inv, steady=True, store_S=True).backward
+    gains = tangent._Gains(bp, system.Phi, system.Gamma_w)
+    first = int(bp.pivots.first[0])
+    assert np.count_nonzero(gains.tslot == first) > 300   # most transitions share frozen gains
 
 
 def test_many_measurement_patterns(monkeypatch):
@@ -301,11 +300,9 @@ def stacked(system, man, x0bar, P0, known):
     return np.vstack(rows), np.concatenate(rhs)
 
 
-@pytest.mark.parametrize("name", ["discrete-3x2", "discrete-4x3", "continuous", "diffuse",
-                                  "known-x0"])
-def test_gauss_newton_matches_dense_variable_projection(name):
-    seed, n, m, q, nu, time, prior = CASES[name]
-    model, theta, problem = case(seed, n, m, q, nu, time, prior, N=30)
+def dense_gauss_newton(model, theta, problem):
+    """(J*, J_redᵀJ_red) of the problem's one maneuver from the stacked A, b: ŝ by least
+    squares, ∂r/∂θ at fixed ŝ by central differences, the projection by QR."""
     man = problem.dataset.maneuvers[0]
     P0 = None if problem.P0inv is None else model.P0
     A, b = stacked(model.system(theta), man, problem.x0bar, P0, problem.x0_known)
@@ -318,16 +315,55 @@ def test_gauss_newton_matches_dense_variable_projection(name):
     dr = central(residual, theta, rel=1e-6)
     Qm = np.linalg.qr(A)[0]
     Jred = dr - Qm @ (Qm.T @ dr)
-    GN = Jred.T @ Jred
+    return 0.5 * float((A @ s_hat - b) @ (A @ s_hat - b)), Jred.T @ Jred
+
+
+@pytest.mark.parametrize("name", ["discrete-3x2", "discrete-4x3", "continuous", "diffuse",
+                                  "known-x0"])
+def test_gauss_newton_matches_dense_variable_projection(name):
+    seed, n, m, q, nu, time, prior = CASES[name]
+    model, theta, problem = case(seed, n, m, q, nu, time, prior, N=30)
+    man = problem.dataset.maneuvers[0]
+    J, GN = dense_gauss_newton(model, theta, problem)
     system, jac = model.system(theta, jacobians=True)
     cv = tangent.hessian(system, jac, man, problem.x0bar, problem.P0inv, problem.x0_known)
-    assert cv.cost == pytest.approx(0.5 * float((A @ s_hat - b) @ (A @ s_hat - b)), rel=1e-9)
+    assert cv.cost == pytest.approx(J, rel=1e-9)
     close(cv.gauss_newton, GN)
     assert np.linalg.eigvalsh(cv.gauss_newton).min() > -1e-10 * np.abs(GN).max()
     only = tangent.hessian(system, jac, man, problem.x0bar, problem.P0inv, problem.x0_known,
                            exact=False)        # the Gauss–Newton columns alone
     assert only.hessian is None
     close(only.gauss_newton, GN)
+
+
+def test_frozen_gains_come_from_the_smoothers_backward_pass():
+    """The tangent pass takes its gains from the smoother's own Riccati recursion: on a
+    record long enough to freeze, with missing samples inside the frozen stretch (the
+    recursion re-enters the exact steps there, then freezes again), the steady and exact
+    Hessians, Gauss–Newton matrices and tangents agree, and the steady Gauss–Newton matrix
+    matches the dense variable-projection oracle."""
+    rng = np.random.default_rng(22)
+    doc, theta = random_doc(rng, 3, 2, 2, 2, "discrete")
+    model = model_from_dict(doc)
+    man = record(rng, 300, 2, 2, missing=False)
+    z = np.where(man.mask, man.z, np.nan)
+    z[150:153] = np.nan
+    man = make_maneuver(man.u, z)
+    problem = Problem(model, Dataset.of([man]))
+    bp = smooth(model.system(theta), man, problem.x0bar, problem.P0inv, steady=True,
+                store_S=True).backward
+    assert np.all(bp.slot[160:270] < 0) and np.all(bp.slot[:120] < 0)   # frozen around
+    assert np.all(bp.slot[149:152] >= 0)                                  # exact in the gap
+    system, jac = model.system(theta, jacobians=True)
+    args = (system, jac, man, problem.x0bar, problem.P0inv)
+    steady = tangent.hessian(*args, steady=True, tangents=True)
+    exact = tangent.hessian(*args, steady=False, tangents=True)
+    for a, b in ((steady.hessian, exact.hessian), (steady.gauss_newton, exact.gauss_newton),
+                 (steady.dx, exact.dx), (steady.dw, exact.dw)):
+        close(a, b, 1e-9)
+    J, GN = dense_gauss_newton(model, theta, problem)
+    assert steady.cost == pytest.approx(J, rel=1e-9)
+    close(steady.gauss_newton, GN)
 
 
 # -- derivative of the smoothed trajectory ------------------------------------------------
