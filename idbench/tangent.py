@@ -508,14 +508,19 @@ def second_term(model, theta):
         s = Mc.shape[0]
         GE = np.zeros((s, s))
         GE[:n, :n], GE[:n, n:n + nu], GE[:n, n + nu:] = G["Phi"], G["Gamma_u"], G["Gamma_w"]
+        # the block wanted is linear in G_E: G_E/c (c a power of two, so exact) keeps the
+        # squarings at those of ‖Mc‖ — ‖G_E‖ (4e5 at BO-105's answer) would add 17 and
+        # cost 2e-10 relative accuracy and 2.3× the time
+        top = float(np.abs(GE).max())
+        c = 2.0 ** np.round(np.log2(top)) if top > 0 else 1.0
         Bm = np.zeros((2 * s, 2 * s))
         Bm[:s, :s] = Bm[s:, s:] = Mc.T
-        Bm[:s, s:] = GE
+        Bm[:s, s:] = GE / c
         dM = model.augmented_derivatives({k: ev.jacobian(k, p) for k in ("A", "B", "B_w")})
         live = np.flatnonzero(np.any(dM.reshape(p, -1), axis=1))
         Db = np.zeros((live.size, 2 * s, 2 * s))
         Db[:, :s, :s] = Db[:, s:, s:] = dM[live].transpose(0, 2, 1)
-        Gam = expm_frechet_many(Bm, Db)[:, :s, s:]               # (live, s, s)
+        Gam = expm_frechet_many(Bm, Db)[:, :s, s:] * c           # (live, s, s)
         out = np.zeros((p, p))
         out[:, live] = dM.reshape(p, s * s) @ Gam.reshape(live.size, s * s).T
         Lc = expm_frechet(Mc.T, GE, compute_expm=False) * model.dt

@@ -155,6 +155,40 @@ def test_nonlinear_entries_need_the_second_derivative_term():
     np.testing.assert_allclose(full.gauss_newton, bare.gauss_newton, rtol=0, atol=0)
 
 
+def test_zero_order_hold_second_term_with_a_large_gradient_matrix():
+    """⟨G_E, ∂²expm(Mc)⟩ with Mc affine in θ (so ∂²Mc = 0) and G_E of size 1e6 (BO-105's
+    is 4e5 at its answer) against the complex step of scipy's Fréchet derivative,
+    Im⟨G_E, L(Mc + ih∂_jMc, ∂_iMc)⟩/h: exact to rounding, not to 1e-10 (the block
+    [[Mcᵀ, G_E], [0, Mcᵀ]] must not be scaled and squared by ‖G_E‖)."""
+    from scipy.linalg import expm_frechet
+    doc = {"time": "continuous", "dt": 0.1, "states": ["x0", "x1"], "inputs": ["u0"],
+           "outputs": ["y0"], "noises": ["w0"],
+           "matrices": {"A": [["a", "b"], ["c", "d"]], "B": [["e"], [0.5]],
+                        "B_w": [[0.3], ["f"]], "H": [[1.0, 0.0]], "D": [[0.0]]},
+           "noise": {"Q": [[1.0]], "R": [[1.0]]},
+           "initial_state": {"mean": [0.0, 0.0], "covariance": [[1.0, 0.0], [0.0, 1.0]]},
+           "parameters": {k: {"initial": v} for k, v in
+                          zip("abcdef", (-0.8, 0.4, -0.3, -1.5, 0.7, 0.2))}}
+    model = model_from_dict(doc)
+    theta = model.theta0.copy()
+    rng = np.random.default_rng(9)
+    G = {"Phi": rng.normal(size=(2, 2)) * 1e6, "Gamma_u": rng.normal(size=(2, 1)) * 1e6,
+         "Gamma_w": rng.normal(size=(2, 1)) * 1e6, "H": np.zeros((1, 2)),
+         "D": np.zeros((1, 1))}
+    got = tangent.second_term(model, theta)(G)
+    ev = model.evaluate(theta)
+    jacs = {k: ev.jacobian(k, model.p) for k in ("A", "B", "B_w")}
+    dM = model.augmented_derivatives(jacs)
+    GE = np.zeros_like(ev.Mc)
+    GE[:2, :2], GE[:2, 2:3], GE[:2, 3:] = G["Phi"], G["Gamma_u"], G["Gamma_w"]
+    h = 1e-30
+    ref = np.array([[np.sum(GE * np.imag(expm_frechet(ev.Mc + 1j * h * dM[j],
+                                                      dM[i].astype(complex),
+                                                      compute_expm=False)) / h)
+                     for j in range(model.p)] for i in range(model.p)])
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+
+
 def test_two_maneuvers_with_weights_and_a_prior():
     """J_T = prior + Σ α_j J*_j (as cost_and_gradient): Hessian and Gauss–Newton matrix
     are the α-weighted sums plus the prior's diagonal."""
