@@ -99,8 +99,9 @@ class SmoothingObjective(Objective):
 
     def evaluate(self, x, curvature=True):
         """Newton's curvature: the tangent problems' Hessian — without the model matrices'
-        second derivatives (in continuous time the ZOH's, a block Fréchet derivative per
-        parameter: a third of a Hessian's cost on BO-105 and 0.15 % of its norm), which
+        second derivatives (in continuous time the ZOH's, block Fréchet derivatives of all
+        parameters in one batch: a sixth of a Hessian's cost on BO-105, 11 of 63 ms, and
+        0.15 % of its norm), which
         :meth:`final_curvature` adds once at the answer — or, where that is not positive
         definite, the Gauss–Newton matrix (a second sweep with its p columns only)."""
         if self.curvature == "none" or not curvature:
