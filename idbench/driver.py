@@ -413,11 +413,10 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
         converged, message = False, "non-finite estimates"
     if final is None or final_point is not point:
         final = objective.final_curvature(point)
-    converged, message, crb, opt = judge(converged, message, final,
-                                         objective.final_gradient(point),
-                                         objective.names,
+    g_final = objective.final_gradient(point)
+    converged, message, crb, opt = judge(converged, message, final, g_final, objective.names,
                                          objective.curvature_label or "curvature", stop,
-                                         held_at_bounds(point.x, point.gradient, lo, hi))
+                                         held_at_bounds(point.x, g_final, lo, hi))
     return Run(point, point.x, converged, it, trace, message, gradient_passes, crb,
                optimality=opt, covariance=covariance(final))
 
@@ -487,6 +486,9 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     elif initial_hessian == "tangent":
         with hessian_passes(problem):
             guess = safely(objective.hessian_guess, x0)
+        if guess is None:     # the cheap curvature cannot be computed there: the exact one
+            objective.note += ("; H_0 from the exact Hessian (the tangent pass's curvature "
+                               "could not be computed at the start)")
         H0 = inverse_hessian_guess(guess if guess is not None else exact_hessian(x0))
     bounds = objective.bounds()
     p = objective.p
@@ -526,7 +528,7 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
     elif crb == "bfgs":
         bounds = np.sqrt(np.clip(np.diag(qn.inverse_hessian), 0, None))
         cov = qn.inverse_hessian
-        if updates < objective.size and H0 is None:
+        if updates < objective.size and initial_hessian != "differences":
             message += (f"; BFGS matrix from {updates} updates for "
                         f"{objective.size} parameters: CRB rough (crb=hessian is exact)")
     else:

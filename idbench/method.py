@@ -243,9 +243,22 @@ def _values(opt):
     return " \\| ".join(show(v) for v in [opt.default, *others])
 
 
+def shipped_methods():
+    """{name: class} of the methods idbench itself registers (its entry points whose
+    module is in idbench.methods), loaded whether or not their optional requirements are
+    installed: their declarations, not their availability."""
+    found = {}
+    for ep in metadata.entry_points(group="idbench.methods"):
+        if ep.value.startswith("idbench.methods."):
+            cls = ep.load()
+            found[cls.name] = cls
+    return found
+
+
 def options_table(names):
     """The markdown table of docs/cli.md "Method options": the common options, then each
-    method's own, from their declarations (type, default first, choices, doc)."""
+    shipped method's own, from their declarations (type, default first, choices, doc)."""
+    classes = shipped_methods()
     rows = ["| method | option | values (default first) | meaning |", "|---|---|---|---|"]
 
     def add(label, options):
@@ -254,7 +267,7 @@ def options_table(names):
             rows.append(f"| {label if i == 0 else ''} | `{key}` | {_values(opt)} | {doc} |")
     add("every method", COMMON_OPTIONS)
     for name in names:
-        options = get_method(name).options
+        options = classes[name].options
         if options:
             add(f"`{name}`", options)
         else:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from idbench.cli import main
-from idbench.method import options_table
+from idbench.method import options_table, shipped_methods
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "scalar"
 GOOD_MODEL = (EXAMPLE / "model.toml").read_text()
@@ -347,4 +347,5 @@ def test_the_documented_method_options_are_the_declared_ones():
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     text = (root / "docs" / "cli.md").read_text(encoding="utf-8")
+    assert sorted(tool.METHODS) == sorted(shipped_methods())     # every shipped method listed
     assert tool.documented(text) == options_table(tool.METHODS)
