@@ -42,9 +42,12 @@ class Settings:
         return not self.steady and not self.estimated
 
 
-def settings(options):
+def settings(options, noise_parameters=False):
+    """The filter's settings from the options; ``sensitivity`` unset: analytic (the
+    stacked sensitivity filters, steady or time varying), perturbation when the model has
+    noise parameters (the analytic filters hold Q and R fixed)."""
     steady = bool(options.get("steady_state", False))
-    sens = options.get("sensitivity") or ("analytic" if steady else "perturbation")
+    sens = options.get("sensitivity") or ("perturbation" if noise_parameters else "analytic")
     return Settings(steady, sens == "analytic",
                     options.get("innovation_covariance") == "estimated",
                     bool(options.get("estimate_initial_state", False)))

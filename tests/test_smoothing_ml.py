@@ -149,8 +149,15 @@ def test_filter_error_ml_with_perturbation_sensitivities_estimates_noise_paramet
     fe = fit("filter-error-ml", model, data, sensitivity="perturbation")
     assert np.all(np.abs(ml.estimates - fe.estimates) / ml.crb < 0.05)
     with pytest.raises(InputError) as exc:      # analytic sensitivities hold Q, R fixed
-        fit("filter-error-ml", model, data, steady_state="true", gradient="sensitivity")
+        fit("filter-error-ml", model, data, steady_state="true", gradient="sensitivity",
+            sensitivity="analytic")
     assert exc.value.field == "parameters.q" and "perturbation" in exc.value.message
+    # unset, the sensitivities are the perturbed filters for a model with noise parameters
+    unset = fit("filter-error-ml", model, data, gradient="sensitivity")
+    perturbed = fit("filter-error-ml", model, data, gradient="sensitivity",
+                    sensitivity="perturbation")
+    assert unset.converged and np.array_equal(unset.estimates, perturbed.estimates)
+    assert np.all(np.abs(unset.estimates - ml.estimates) / ml.crb < 0.05)
 
 
 def test_filter_error_ml_adjoint_estimates_noise_parameters():

@@ -75,7 +75,7 @@ class FilterErrorObjective(Objective):
 
     def __init__(self, problem, options):
         from idbench.filter_ml import Setup, settings
-        st = settings(options)
+        st = settings(options, bool(problem.model.noise_parameters))
         adjoint = (options.get("gradient") or ("sensitivity" if st.estimated else "adjoint")
                    ) == "adjoint"
         if adjoint and st.estimated:
@@ -201,10 +201,10 @@ class FilterErrorML(Method):
     options = {
         "steady_state": Option(bool, False, "steady-state filter (DARE) instead of the exact "
                                "time-varying filter from x̄0, P0"),
-        "sensitivity": Option(str, None, "analytic sensitivity filters or one perturbed filter "
-                              "run per parameter (forward differences); default analytic with "
-                              "steady_state=true, perturbation otherwise",
-                              ("analytic", "perturbation")),
+        "sensitivity": Option(str, None, "analytic sensitivity filters (steady or time "
+                              "varying) or one perturbed filter run per parameter (forward "
+                              "differences); default analytic, perturbation when the model "
+                              "has noise parameters", ("analytic", "perturbation")),
         "innovation_covariance": Option(str, "riccati", "R̄ from the Riccati equation with the "
                                         "model's Q, R (exact gradient) or estimated by eq. 13 "
                                         "and held fixed in the θ step (MMLE3)",
