@@ -72,8 +72,9 @@ of CHUNK, so the chunk sums are those of the one-segment sweep; G differs from i
 rounding of the per-segment outer products (~1e-15 relative). Each sample is filtered twice
 and swept back once: on BO-105 (n = 12, m = 11) about 1.3× the time of storing the whole
 record at N = 1e4 and 1e5 (hence the budget), the same time per sample at 1e6 (where
-storing took 2.6× more, tools/adjoint_checkpoint.py); S from 1024 to 3072 samples within 3 % of each other, 4096
-8 % slower at N = 1e6 (the buffer outgrows the cache), 2048 chosen.
+storing took 2.6× more, tools/adjoint_checkpoint.py); S from 1024 to 3072 samples within
+3 % of each other, 4096 8 % slower at N = 1e6 (the buffer outgrows the cache), 2048
+chosen.
 Memory: S(n² + mn + m² + 4n + 3m) doubles for the buffer (≈ 3.8 KB per sample; S = N up
 to the budget, then 7.8 MB for BO-105) and 2n² + n per segment for the checkpoints
 (≈ 1.2 B per sample of the record), on top of the record itself.

@@ -582,7 +582,7 @@ def drive(method, objective, options):
         run = gauss_newton(objective, options["max_iter"], options["tol"], stop)
     elif driver == "quasi-newton":
         run = quasi_newton_run(objective, options["max_iter"], options["tol"],
-                               crb=options.get("crb", "hessian"),
+                               crb="bfgs" if options.get("crb") == "bfgs" else "hessian",
                                initial_hessian=objective.initial_hessian
                                or options.get("initial_hessian", "identity"),
                                stop=stop)

@@ -178,3 +178,39 @@ def test_filter_error_ml_adjoint_with_noise_parameters_and_the_steady_filter():
     res = fit("filter-error-ml", model, data, gradient="adjoint", steady_state="true")
     assert res.converged, res.message
     assert np.all(np.abs(res.estimates - model.theta_true) < 4 * res.crb), res.estimates
+
+
+def test_default_crb_is_the_information_of_the_same_likelihood():
+    """crb=information (the default): at smoothing-ml's answer the CRB is sqrt(diag M⁻¹) with
+    M = Σ_k ∂eᵀΣ_k⁻¹∂e + ½ tr(Σ_k⁻¹∂Σ_kΣ_k⁻¹∂Σ_k) of the exact time-varying filter (innovations
+    of an independent filter written in tests/test_filter_error_ml.py, derivatives by
+    central differences; the scalar example, two maneuvers weighted 1 and 0.5, samples
+    missing); crb=hessian keeps the Hessian by differences of the exact gradient; both
+    judge the same optimum."""
+    from test_filter_error_ml import information_by_differences
+    sc = find_scenario("scalar-doublet")
+    model = sc.model("correct-q")
+    mans = []
+    for seed, gap in ((1, 4), (2, 9)):
+        man = sc.simulate(seed).maneuvers[0]
+        z = np.where(man.mask, man.z, np.nan)
+        z[gap] = np.nan
+        mans.append(make_maneuver(man.u, z))
+    data = Dataset.of(mans, weights=[1.0, 0.5])
+    res = fit("smoothing-ml", model, data)
+    assert res.converged, res.message
+    assert res.crb_method.startswith("information matrix")
+    M = information_by_differences(model, data, res.estimates, steady=False)
+    np.testing.assert_allclose(res.crb, np.sqrt(np.diag(np.linalg.inv(M))), rtol=1e-5)
+    hess = fit("smoothing-ml", model, data, crb="hessian")
+    assert hess.converged and hess.crb_method.startswith("Hessian by central differences")
+    assert_same_optimum(res, hess, crb_units=1e-3)
+
+
+def test_noise_parameters_fall_back_to_the_hessian():
+    """The analytic sensitivities hold Q and R fixed: with noise parameters the default CRB
+    is the Hessian by differences, and says so."""
+    model = model_from_dict(scalar_noise_doc(200))
+    res = fit("smoothing-ml", model, noise_data(model, 200, 5))
+    assert res.converged, res.message
+    assert res.crb_method.startswith("Hessian by central differences")

@@ -18,9 +18,13 @@ parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exa
 
 Driver: the shared quasi-Newton (rank-two update, as smoothing-id) from H_0 = the inverse
 Gauss–Newton matrix of J* (tangent pass) with the noise parameters' columns by differences
-(``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); CRB from the Hessian
-of the NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per
-maneuver, counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
+(``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); the curvature that
+judges the answer and gives the CRB: the eq. 14 information of the same likelihood from the
+exact filter's analytic sensitivities (``crb=information``, the default; p sensitivity
+passes per maneuver, counted as ``sensitivity_hessian``; where the model has noise
+parameters or a P_0 that is not proper or known, the Hessian instead), the Hessian of the
+NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per maneuver,
+counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
 Passes: ``smoother`` += 1 per maneuver per evaluation (the log-determinant sweep rides
 on the same backward recursion and is not a pass through the data: it does not read z).
 """
@@ -38,6 +42,12 @@ class LikelihoodObjective(Objective):
         self.steady = options["steady_state"]
         h0 = options.get("initial_hessian", "auto")
         self.initial_hessian = "tangent" if h0 == "auto" else h0
+        self.information = (self._information_setup(problem)
+                            if options.get("crb", "information") == "information" else None)
+        if self.information is not None:
+            self.has_hessian = True
+            self.hessian_label = ("information matrix (paper eq. 14) of the exact likelihood, "
+                                  "from the time-varying filter's sensitivities")
         # ½ Σ_j α_j m_j ln 2π (m_j scalar measurements) is left out of the reported cost, as
         # filter-error-ml and statsmodels-ml leave it out: all three report the same J
         self.constant = 0.5 * np.log(2 * np.pi) * sum(
@@ -62,6 +72,37 @@ class LikelihoodObjective(Objective):
         return Point(x, float(J), g + grad, data=tuple(x0s))
 
     trial = evaluate
+
+    @staticmethod
+    def _information_setup(problem):
+        """The exact time-varying Kalman filter of the same likelihood (idbench.filter_ml,
+        analytic sensitivities), or None where it cannot give the information: noise
+        parameters (its analytic sensitivities hold Q and R fixed) or a P_0 that is not
+        proper or known (the filter needs one); the CRB is then the Hessian by differences."""
+        from idbench.errors import InputError
+        from idbench.filter_ml import Setup, settings
+        from idbench.linalg import positive_definite
+        if problem.model.noise_parameters:
+            return None
+        if not problem.x0_known and (problem.P0inv is None
+                                     or not positive_definite(problem.P0inv)):
+            return None
+        try:
+            return Setup(problem, settings({"steady_state": False, "sensitivity": "analytic"}))
+        except InputError:
+            return None
+
+    def hessian(self, x):
+        """The eq. 14 information of the exact likelihood at x (``crb=information``):
+        Σ_k ∂νᵀΣ_k⁻¹∂ν + ½ tr(Σ_k⁻¹∂Σ_kΣ_k⁻¹∂Σ_k) from one filter pass and the stacked
+        time-varying sensitivity filters (docs/methods.md §3) — what filter-error-ml reports
+        for the same likelihood — plus the prior's weights."""
+        from idbench.filter_ml import FAILURES, filter_pass, sensitivities
+        try:
+            nominal = filter_pass(self.problem, self.information, x)
+            return sensitivities(self.problem, self.information, nominal)[1]
+        except FAILURES as exc:
+            raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
 
     def hessian_guess(self, x):
         """H_0's curvature (``initial_hessian=tangent``, docs/methods.md §7): the
@@ -94,9 +135,12 @@ class SmoothingML(Method):
     options = {
         "steady_state": Option(bool, False, "freeze the smoother's gains once the backward "
                                "Riccati recursion has converged (exact to 1e-13)"),
-        "crb": Option(str, "hessian", "Cramér–Rao bound from the Hessian of the NLL by central "
-                      "differences of the exact gradient, or from the final BFGS matrix "
-                      "(approximate)", ("hessian", "bfgs")),
+        "crb": Option(str, "information", "Cramér–Rao bound (and the curvature that judges "
+                      "the answer) from the eq. 14 information of the same likelihood (the "
+                      "exact filter's analytic sensitivities; the Hessian where the model has "
+                      "noise parameters or a diffuse P0), from the Hessian of the NLL by "
+                      "central differences of the exact gradient (2p passes), or from the "
+                      "final BFGS matrix (approximate)", ("information", "hessian", "bfgs")),
         "initial_hessian": Option(str, "auto", "H_0 of the rank-two update: the identity, "
                                   "the inverse Hessian by central differences at the start "
                                   "(2p passes), or tangent: the Gauss–Newton matrix of J* "
