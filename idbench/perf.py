@@ -466,7 +466,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
               budget=None, progress=True):
     """perf.csv rows (PERF_COLUMNS order) and the peak flop/s used for them."""
     peak = peak or peak_flops(PEAK_N_QUICK if quick else PEAK_N)
-    single = budget or (10.0 if quick else 40.0)    # s, longest single call measured
+    single = budget or (10.0 if quick else 20.0)    # s, longest single call measured
     total = 1.5 if quick else 4.0                    # s, per implementation and size
     R = 3 if quick else 5
     rows = []
