@@ -197,6 +197,12 @@ def _embedded_blocks(Rbar, masks):
     return out
 
 
+def information(problem, setup, theta):
+    """The eq. 14 information at θ (docs/methods.md §3): one filter pass and the sensitivity
+    filters (:func:`sensitivities`); raises one of FAILURES where they cannot be computed."""
+    return sensitivities(problem, setup, filter_pass(problem, setup, theta))[1]
+
+
 def sensitivities(problem, setup, nom, want_info=True):
     """∇J_T and the information M (eq. 14) at nom.phi: p sensitivities per maneuver — the
     analytic ones as one stacked recursion of all p (docs/methods.md §3), the perturbation

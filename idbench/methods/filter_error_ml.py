@@ -182,10 +182,9 @@ class FilterErrorObjective(Objective):
 
     def hessian(self, x):
         """The eq. 14 information at x (the sensitivity passes, once)."""
-        from idbench.filter_ml import FAILURES, filter_pass, sensitivities
+        from idbench.filter_ml import FAILURES, information
         try:
-            nom = filter_pass(self.problem, self.setup, x)
-            return sensitivities(self.problem, self.setup, nom)[1]
+            return information(self.problem, self.setup, x)
         except FAILURES as exc:
             raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
 

@@ -42,9 +42,9 @@ class LikelihoodObjective(Objective):
         self.steady = options["steady_state"]
         h0 = options.get("initial_hessian", "auto")
         self.initial_hessian = "tangent" if h0 == "auto" else h0
-        self.information = (self._information_setup(problem)
+        self.filter_setup = (self._information_setup(problem)
                             if options.get("crb", "information") == "information" else None)
-        if self.information is not None:
+        if self.filter_setup is not None:
             self.has_hessian = True
             self.hessian_label = ("information matrix (paper eq. 14) of the exact likelihood, "
                                   "from the time-varying filter's sensitivities")
@@ -97,10 +97,9 @@ class LikelihoodObjective(Objective):
         Σ_k ∂νᵀΣ_k⁻¹∂ν + ½ tr(Σ_k⁻¹∂Σ_kΣ_k⁻¹∂Σ_k) from one filter pass and the stacked
         time-varying sensitivity filters (docs/methods.md §3) — what filter-error-ml reports
         for the same likelihood — plus the prior's weights."""
-        from idbench.filter_ml import FAILURES, filter_pass, sensitivities
+        from idbench.filter_ml import FAILURES, information
         try:
-            nominal = filter_pass(self.problem, self.information, x)
-            return sensitivities(self.problem, self.information, nominal)[1]
+            return information(self.problem, self.filter_setup, x)
         except FAILURES as exc:
             raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
 
