@@ -42,9 +42,8 @@ class LikelihoodObjective(Objective):
         self.steady = options["steady_state"]
         h0 = options.get("initial_hessian", "auto")
         self.initial_hessian = "tangent" if h0 == "auto" else h0
-        self.filter_setup = (self._information_setup(problem)
-                            if options.get("crb", "information") == "information" else None)
-        if self.filter_setup is not None:
+        self._filter_setup = None     # built on the first hessian(): evaluate() needs none
+        if options.get("crb", "information") == "information" and self._has_information(problem):
             self.has_hessian = True
             self.hessian_label = ("information matrix (paper eq. 14) of the exact likelihood, "
                                   "from the time-varying filter's sensitivities")
@@ -74,32 +73,29 @@ class LikelihoodObjective(Objective):
     trial = evaluate
 
     @staticmethod
-    def _information_setup(problem):
-        """The exact time-varying Kalman filter of the same likelihood (idbench.filter_ml,
-        analytic sensitivities), or None where it cannot give the information: noise
-        parameters (its analytic sensitivities hold Q and R fixed) or a P_0 that is not
-        proper or known (the filter needs one); the CRB is then the Hessian by differences."""
-        from idbench.errors import InputError
-        from idbench.filter_ml import Setup, settings
+    def _has_information(problem):
+        """Whether the exact time-varying Kalman filter of the same likelihood
+        (idbench.filter_ml, analytic sensitivities) can give the information: not with noise
+        parameters (its analytic sensitivities hold Q and R fixed) nor with a P_0 that is
+        neither proper nor known (the filter needs one); the CRB is then the Hessian by
+        differences."""
         from idbench.linalg import positive_definite
         if problem.model.noise_parameters:
-            return None
-        if not problem.x0_known and (problem.P0inv is None
-                                     or not positive_definite(problem.P0inv)):
-            return None
-        try:
-            return Setup(problem, settings({"steady_state": False, "sensitivity": "analytic"}))
-        except InputError:
-            return None
+            return False
+        return problem.x0_known or (problem.P0inv is not None
+                                    and positive_definite(problem.P0inv))
 
     def hessian(self, x):
         """The eq. 14 information of the exact likelihood at x (``crb=information``):
         Σ_k ∂νᵀΣ_k⁻¹∂ν + ½ tr(Σ_k⁻¹∂Σ_kΣ_k⁻¹∂Σ_k) from one filter pass and the stacked
         time-varying sensitivity filters (docs/methods.md §3) — what filter-error-ml reports
         for the same likelihood — plus the prior's weights."""
-        from idbench.filter_ml import FAILURES, information
+        from idbench.filter_ml import FAILURES, Setup, information, settings
+        if self._filter_setup is None:
+            self._filter_setup = Setup(self.problem, settings(
+                {"steady_state": False, "sensitivity": "analytic"}))
         try:
-            return information(self.problem, self.filter_setup, x)
+            return information(self.problem, self._filter_setup, x)
         except FAILURES as exc:
             raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
 
