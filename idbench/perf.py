@@ -16,8 +16,12 @@
   the columns compile_s, temp_mb, compilation excluded from ``seconds``).
 
 Timing protocol of :mod:`idbench.timing` (as the campaigns): process CPU, BLAS pinned to
-one thread, compiled first (a warm-up on a short record), repeats interleaved across
-implementations, medians.
+one thread, compiled first (a warm-up on a short record), then at each record length one
+untimed call of every implementation timed more than once there (its record-length work
+arrays touched: the first call at a new N pays their page faults, which a fit's later
+evaluations do not; measured at N = 1e5 on BO-105: 1377 minor faults and 0.16 s of system
+time in the exact smoothing pass's first call, 266 and < 0.03 s in the next ones), repeats
+interleaved across implementations, medians.
 Implementations too slow for a size (the single-call time predicted from the last measured
 size, linear in N, above the budget) are extrapolated linearly from that size and marked
 ``extrapolated`` in perf.csv (hollow markers, dashed lines in perf.png).
@@ -347,9 +351,13 @@ def _calls(model, man, others=None):
 
 def time_calls(calls, counts):
     """CPU seconds of ``counts[k]`` calls of each zero-argument ``calls[k]``, interleaved
-    (the order rotates each round), BLAS pinned to one thread (:mod:`idbench.timing`)."""
+    (the order rotates each round), BLAS pinned to one thread (:mod:`idbench.timing`),
+    after one untimed call of each ``k`` with ``counts[k] > 1`` (first touch of its work
+    arrays; a call timed once is long enough for that to be a small part)."""
+    jobs = {k: (calls[k], ()) for k in counts}
     with timing.one_thread():
-        return timing.interleaved({k: (calls[k], ()) for k in counts}, counts)
+        timing.warm_up({k: job for k, job in jobs.items() if counts[k] > 1})
+        return timing.interleaved(jobs, counts)
 
 
 def _jax_warm_up(model, man):

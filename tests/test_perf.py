@@ -164,6 +164,16 @@ def test_timing_protocol_interleaves_and_counts():
     assert timing.quartiles([1.0, 2.0, 3.0, 4.0, 5.0])[0] == 3.0
 
 
+def test_perf_calls_repeated_at_a_length_are_warmed_up_first():
+    """perf.time_calls: an untimed first call of every implementation timed more than once,
+    none for one timed once; then the interleaved samples."""
+    calls = []
+    jobs = {k: (lambda k=k: calls.append(k)) for k in "abc"}
+    samples = perf.time_calls(jobs, {"a": 2, "b": 1})
+    assert calls == ["a", "a", "b", "a"]
+    assert {k: len(v) for k, v in samples.items()} == {"a": 2, "b": 1}
+
+
 def test_one_writer_for_every_table(tmp_path):
     from idbench.io import write_table
     path = tmp_path / "t.csv"
