@@ -77,7 +77,8 @@ class Rows(NamedTuple):
 
 class Pivots(NamedTuple):
     """What the log-determinant and its adjoint (docs/methods.md §7) need from each exact
-    step of :func:`backward_filter`, by slot: ``M`` (room, n, n) ← M_k = S_{k|k} − S_{k|k}ΓwK_B,
+    step of :func:`backward_filter`, by slot: ``M`` (room, n, n) ← M_k = S_{k|k} − S_{k|k}ΓwK_B
+    (a single slot (1, n, n): M_k is not kept, that slot is overwritten),
     ``Ci`` (room, q, q) ← C_k⁻¹, ``ld`` (room,) ← ln|C_k|, and ``first`` (1,) ← the slot of
     the step whose gains froze (−1: none)."""
     M: np.ndarray
@@ -986,7 +987,8 @@ def backward_filter(dyn, info, rec, gains, rows, maps, freeze_tol, every, chunk,
                 return -2, nck, any_frozen
         else:
             if not _exact_downdate(Phi, Gu, Gw, Qinv, S, y, u, k, KB[sl], wB[sl],
-                                   Kwc if first else nokw, SG, C, piv.M[sl], T, v, yp, gy,
+                                   Kwc if first else nokw, SG, C,
+                                   piv.M[min(sl, piv.M.shape[0] - 1)], T, v, yp, gy,
                                    piv.Ci[sl], KI):
                 return -2, nck, any_frozen
             prod = 1.0                  # ln|C| = 2 ln Π L_aa (C holds its Cholesky factor)

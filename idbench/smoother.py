@@ -103,8 +103,9 @@ class BackwardPass:
     only (by slot), ``Y`` (N, n) is y_{k|k}, ``srow``/``Sck`` tell where S_{k|k} is S∞
     (``Sinf``) or stored (anchors of λ), ``Kwc`` is the frozen map K_w = C⁻¹Γwᵀ
     (w_B(k) = K_w y_{k+1|k+1}), ``frozen`` whether any sample froze, ``pivots`` the
-    exact steps' M_k, C_k⁻¹, ln|C_k| (:class:`kernels.Pivots`, trimmed to the steps used)
-    and ``Sk`` their S_{k|k} (by slot) when asked for.
+    exact steps' M_k, C_k⁻¹, ln|C_k| (:class:`kernels.Pivots`, trimmed to the steps used;
+    M None when only ``store_S`` asked for them) and ``Sk`` their S_{k|k} (by slot) when
+    asked for.
     """
     S0: np.ndarray
     y0: np.ndarray
@@ -176,12 +177,14 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
     the record; short records and time-varying Φ(k): :func:`kernels.backward_information`.
     ``pivots`` (time-invariant Φ, any length): :func:`kernels.backward_filter` also stores
     M_k, C_k⁻¹ and ln|C_k| of every exact step for the log-determinant (docs/methods.md §7),
-    in arrays lent by ``workspace``; ``store_S`` (implies ``pivots``) S_{k|k} of every exact
-    step as well, so that the tangent pass (docs/methods.md §9) takes all its gains from
-    this one Riccati recursion.
+    in arrays lent by ``workspace``; ``store_S`` S_{k|k}, C_k⁻¹ and ln|C_k| of every exact
+    step (M_k only with ``pivots`` too: the tangent pass never reads it, N n² doubles), so
+    that the tangent pass (docs/methods.md §9) takes all its gains from this one Riccati
+    recursion.
     """
     N = z.shape[0]
     n, q = Phis.shape[1], Gw.shape[1]
+    keep_M = pivots
     pivots = pivots or store_S
     Qinv = _spd_inverse(Q) if q else np.zeros((0, 0))
     steps = max(N - 1, 0)
@@ -207,7 +210,7 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
         KB = np.empty((room, q, n))
         wB = np.empty((room, q))
         Sck = np.empty(((room + 1) // ANCHOR_EVERY + 2, n, n))
-        piv = _pivots(workspace, room, n, q) if pivots else None
+        piv = _pivots(workspace, room if keep_M else 1, room, n, q) if pivots else None
         Sk = _take(workspace, "S_kk", (room, n, n)) if store_S else None
         used, nck, frozen = kernels.backward_filter(
             dyn, info, rec, Gains(KB, wB, slot, KBc, Kwc), Rows(Y, srow, Sck, S0), maps,
@@ -218,15 +221,17 @@ def backward_pass(Phis, Gu, Gw, Q, W, L, pat, full, D, u, z, steady=False, works
             return BackwardPass(S0, Y[0].copy(), KB[:used], slot, KBc, wB[:used], Qinv,
                                 Y=Y, srow=srow, Sck=Sck[:nck], Sinf=Sinf, Kwc=Kwc, Q=Q,
                                 frozen=bool(frozen),
-                                pivots=Pivots(piv.M[:used], piv.Ci[:used], piv.ld[:used],
+                                pivots=Pivots(piv.M[:used] if keep_M else None,
+                                              piv.Ci[:used], piv.ld[:used],
                                               piv.first) if pivots else None,
                                 Sk=Sk[:used] if store_S else None)
         room = steps  # slow convergence or many gaps: keep every exact step
 
 
-def _pivots(workspace, room, n, q):
-    """:class:`kernels.Pivots` with room for ``room`` exact steps."""
-    return Pivots(_take(workspace, "pivot_M", (room, n, n)),
+def _pivots(workspace, room_M, room, n, q):
+    """:class:`kernels.Pivots` with room for ``room`` exact steps (``room_M`` of M_k: 1 when
+    it is not kept, the kernel then overwrites that one slot)."""
+    return Pivots(_take(workspace, "pivot_M", (room_M, n, n)),
                   _take(workspace, "pivot_Ci", (room, q, q)), _take(workspace, "pivot_ld", (room,)),
                   np.full(1, -1, dtype=np.int64))
 
