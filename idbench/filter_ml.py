@@ -5,8 +5,8 @@ filter_error_ml.py.
 ``filter_pass`` runs the Kalman filter (steady state or exact time varying) on every
 maneuver at φ = [θ; x_0 per maneuver] and gives J_T; ``sensitivities`` adds ∇J_T and the
 information M of eq. 14 from the sensitivities of every parameter on every maneuver
-(analytic: all p in one stacked recursion, docs/methods.md §3; or p perturbed filter runs).
-The method file's docstring states the equations.
+(analytic: all p in one stacked recursion, docs/methods.md §3, the noise parameters' ∂Q, ∂R
+included; or p perturbed filter runs). The method file's docstring states the equations.
 """
 from __future__ import annotations
 
@@ -42,12 +42,11 @@ class Settings:
         return not self.steady and not self.estimated
 
 
-def settings(options, noise_parameters=False):
+def settings(options):
     """The filter's settings from the options; ``sensitivity`` unset: analytic (the
-    stacked sensitivity filters, steady or time varying), perturbation when the model has
-    noise parameters (the analytic filters hold Q and R fixed)."""
+    stacked sensitivity filters, steady or time varying, noise parameters included)."""
     steady = bool(options.get("steady_state", False))
-    sens = options.get("sensitivity") or ("perturbation" if noise_parameters else "analytic")
+    sens = options.get("sensitivity") or "analytic"
     return Settings(steady, sens == "analytic",
                     options.get("innovation_covariance") == "estimated",
                     bool(options.get("estimate_initial_state", False)))
@@ -205,8 +204,11 @@ def information(problem, setup, theta):
 
 def sensitivities(problem, setup, nom, want_info=True):
     """∇J_T and the information M (eq. 14) at nom.phi: p sensitivities per maneuver — the
-    analytic ones as one stacked recursion of all p (docs/methods.md §3), the perturbation
-    variant as p perturbed filter runs."""
+    analytic ones as one stacked recursion of all p (docs/methods.md §3; ∂Q, ∂R of noise
+    parameters in ∂R̄ or ∂Σ_k, the gains and the Riccati derivative), the perturbation
+    variant as p perturbed filter runs. With the model's Q, R (innovation_covariance=
+    riccati) g is the exact gradient, Σ r_kᵀ∂ν_k − ½Σ r_kᵀ∂R̄r_k + ½Σ tr(R̄⁻¹∂R̄) (R̄ → Σ_k
+    when time varying), and M adds ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) to Σ ∂_iνᵀR̄⁻¹∂_jν."""
     st, model = setup.st, setup.model
     p = setup.p
     theta = nom.phi[:p]
@@ -276,7 +278,7 @@ def _analytic(st, setup, man, rec, pat, masks, system, ss, jac, dP, dRbar, x0, P
     npat = masks.shape[0]
     extra = Pj - p
     jac_j = {k: np.concatenate([jac[k], np.zeros((extra,) + jac[k].shape[1:])])
-             if extra else jac[k] for k in _KEYS}
+             if extra else jac[k] for k in _KEYS + ("Q", "R") if k in jac}
     dX0 = np.zeros((n, Pj))
     dX0[:, p:] = np.eye(n)[:, :extra]
     dRp = np.zeros((Pj, npat, m, m))

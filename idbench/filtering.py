@@ -13,7 +13,8 @@ Two filters:
 * **time varying** — from (x̄_0, P_0), per-channel updates in Joseph form, exact likelihood
   ½Σ(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|).
 
-Each has analytic sensitivities of all p parameters at once: the sensitivity states
+Each has analytic sensitivities of all p parameters at once (noise parameters too: ∂Q, ∂R
+enter ∂(ΓwQΓwᵀ), ∂R̄ or ∂Σ_k, the gain and the Riccati derivative): the sensitivity states
 stacked with the parameter index last (∂X̄ an n×p matrix, ∂P n×n×p), so that each step is
 one product of a nominal matrix with all p sensitivities (:func:`stacked_recursion` and
 :func:`steady_sensitivity_chunks` for the steady filter, :func:`tv_sensitivities` for the
@@ -386,33 +387,37 @@ def _pairs(T):
 
 
 @njit(cache=True)
-def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, z, k0, k1,
-                     x, P, dX, dP, exact, store, de, eps, A, g):
+def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, dR, mask, u, z, k0,
+                     k1, x, P, dX, dP, exact, store, de, eps, A, g):
     """Exact sensitivities of the time-varying filter for all p parameters at once, on
     samples k0..k1-1 (the derivative of the Riccati recursion, docs/methods.md §3).
 
     Runs the nominal filter (``x``, ``P`` carried, as :func:`tv_filter`) beside the stacked
     sensitivities, the parameter index last: ∂X̄ (n, p) and ∂P (n, n, pc) for the pc
-    parameters that move a covariance (∂Φ, ∂Γw or ∂H ≠ 0; they come first, the others have
-    ∂P = 0; ``dPhi``, ``dH``, ``dGQG`` hold those pc, ``dGu``, ``dD`` all p; only the
-    (channel, state) and (channel, input) pairs where some ∂H, ∂D ≠ 0 are visited). With
-    H, K, ∂H at the measured channels (zero rows / columns elsewhere), A_u = I − KH,
-    A_f = ΦA_u, w = Σ⁻¹e, v = Hᵀw, Ω = ½(Σ⁻¹ − wwᵀ):
+    parameters that move a covariance (∂Φ, ∂Γw, ∂H, ∂Q or ∂R ≠ 0; they come first, the
+    others have ∂P = 0; ``dPhi``, ``dH``, ``dGQG`` = ∂(ΓwQΓwᵀ) = ∂ΓwQΓwᵀ + Γw∂QΓwᵀ + ΓwQ∂Γwᵀ
+    and ``dR`` (m, m, pc) hold those pc, ``dGu``, ``dD`` all p; only the (channel, state),
+    (channel, input) and (channel, channel) pairs where some ∂H, ∂D, ∂R ≠ 0 are visited).
+    With H, K, ∂H, ∂R at the measured channels (zero rows / columns elsewhere),
+    A_u = I − KH, A_f = ΦA_u, w = Σ⁻¹e, v = Hᵀw, Ω = ½(Σ⁻¹ − wwᵀ):
 
         ∂e   = −H∂X̄ − ∂H x̄ − ∂D u
-        ∂X̂  = ∂X̄ + K(∂e − ∂H Pv) + A_u(∂P v + P ∂Hᵀw)                 (= ∂X̄ + ∂K e + K∂e)
+        ∂Σ   = H∂PHᵀ + ∂H PHᵀ + HP∂Hᵀ + ∂R
+        ∂X̂  = ∂X̄ + K(∂e − ∂H Pv − ∂R w) + A_u(∂P v + P ∂Hᵀw)     (= ∂X̄ + ∂K e + K∂e)
         ∂X̄' = Φ∂X̂ + ∂Φ x̂ + ∂Γu u
-        ∂P'  = A_f∂PA_fᵀ + C + Cᵀ + ∂(ΓwQΓwᵀ),   C = (∂Φ − ΦK∂H) P_u Φᵀ
+        ∂P'  = A_f∂PA_fᵀ + C + Cᵀ + ΦK∂RKᵀΦᵀ + ∂(ΓwQΓwᵀ),   C = (∂Φ − ΦK∂H) P_u Φᵀ
 
-    each a product of a nominal matrix with all p (or pc) sensitivities at once: ∂P' as
-    S + Sᵀ with S = [½A_f | ΦP_u]·[(A_f∂P)ᵀ; (∂Φ − ΦK∂H)ᵀ] (blockwise transposes).
-    Writes ∂e_k at de[:, k − k0] (channel positions, 0 where missing). ``exact``: adds to
-    ``g`` the gradient of the exact likelihood, Σ_k [wᵀ∂e + ⟨Ω, ∂Σ⟩] with
-    ∂Σ = H∂PHᵀ + ∂H PHᵀ + HP∂Hᵀ, so ⟨Ω, ∂Σ⟩ = ⟨HᵀΩH, ∂P⟩ + 2⟨ΩHP, ∂H⟩ where
-    HᵀΩH = ½((L⁻¹H)ᵀL⁻¹H − vvᵀ) and 2ΩHP = Kᵀ − w(Pv)ᵀ (L = chol Σ); with ``store``
-    also ε_k = L_k⁻¹∂e_k at eps[:, k − k0] (compact rows) and the upper triangle of
-    L_k⁻¹∂Σ_kL_k⁻ᵀ (the off-diagonal entries once, the diagonal /√2) in rows
-    (k − k0)·m(m+1)/2 + … of A, so that eq. 14 plus ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) is Σ εᵀε + AᵀA.
+    (∂K = (∂PHᵀ + P∂Hᵀ − K∂Σ)Σ⁻¹ and ∂P_u = A_u∂PA_uᵀ − P_u∂HᵀKᵀ − K∂HP_u + K∂RKᵀ from
+    P_u = P − KΣKᵀ), each a product of a nominal matrix with all p (or pc) sensitivities at
+    once: ∂P' as S + Sᵀ with S = [½A_f | ΦP_u | ½ΦK]·[(A_f∂P)ᵀ; (∂Φ − ΦK∂H)ᵀ; (ΦK∂R)ᵀ]
+    (blockwise transposes; the third block only when some ∂R ≠ 0). Writes ∂e_k at
+    de[:, k − k0] (channel positions, 0 where missing). ``exact``: adds to ``g`` the
+    gradient of the exact likelihood, Σ_k [wᵀ∂e + ⟨Ω, ∂Σ⟩] with ⟨Ω, ∂Σ⟩ = ⟨HᵀΩH, ∂P⟩ +
+    2⟨ΩHP, ∂H⟩ + ⟨Ω, ∂R⟩ where HᵀΩH = ½((L⁻¹H)ᵀL⁻¹H − vvᵀ), 2ΩHP = Kᵀ − w(Pv)ᵀ (L = chol Σ)
+    and Σ⁻¹ = L⁻ᵀL⁻¹; with ``store`` also ε_k = L_k⁻¹∂e_k at eps[:, k − k0] (compact rows)
+    and the upper triangle of L_k⁻¹∂Σ_kL_k⁻ᵀ (the off-diagonal entries once, the diagonal
+    /√2) in rows (k − k0)·m(m+1)/2 + … of A, so that eq. 14 plus ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) is
+    Σ εᵀε + AᵀA.
     Subnormal entries of P, ∂P and the nominal matrices are set to 0 (:func:`_flush`).
     Returns False if some Σ_k is not positive definite.
     """
@@ -426,12 +431,14 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
     c2 = np.sqrt(0.5)
     for X in (Phi, Gu, Gw, H, D, Q, R):          # subnormal constants (see _flush)
         _flush(X)
-    for X in (dPhi, dGu, dH, dD, dGQG):
+    for X in (dPhi, dGu, dH, dD, dGQG, dR):
         _flush(X)
     has_dGQG = np.any(dGQG != 0.0)
     tiny = TINY
     hpairs = _pairs(dH)
     dpairs = _pairs(dD)
+    rpairs = _pairs(dR)
+    mr = m if rpairs.shape[0] > 0 else 0     # rows of the ΦK∂RKᵀΦᵀ term in S = LW·Stk
     PhiT = np.ascontiguousarray(Phi.T)
     GQG = np.dot(np.dot(Gw, Q), Gw.T)
     # nominal filter, compact in the measured channels for the factorization
@@ -458,7 +465,7 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
     Au = np.zeros((n, n))
     AuT = np.zeros((n, n))
     Af = np.zeros((n, n))
-    LW = np.zeros((n, 2 * n))       # [½A_f | ΦP_u]
+    LW = np.zeros((n, 2 * n + mr))  # [½A_f | ΦP_u | ½ΦK]
     PK = np.zeros((n, m))
     KR = np.zeros((n, m))
     v = np.zeros(n)
@@ -474,9 +481,12 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
     hw = np.zeros((n, pc))
     Phw = np.zeros((n, pc))
     Y1 = np.zeros((n, n, pc))
-    Stk = np.zeros((2 * n, n, pc))
+    Stk = np.zeros((2 * n + mr, n, pc))
     S = np.zeros((n, n, pc))
-    Y12, Stk2, S2 = Y1.reshape(n, n * pc), Stk.reshape(2 * n, n * pc), S.reshape(n, n * pc)
+    Y12, Stk2 = Y1.reshape(n, n * pc), Stk.reshape(2 * n + mr, n * pc)
+    S2 = S.reshape(n, n * pc)
+    Li = np.zeros((m, m))           # L⁻¹ (compact), with ∂R
+    Om = np.zeros((m, m))           # Ω = ½(Σ⁻¹ − wwᵀ) (compact), with ∂R
     sz = m if store else 0
     V1 = np.zeros((sz, n, pc))
     V12 = V1.reshape(sz, n * pc)
@@ -543,6 +553,17 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
             _lsolve(L, ms, ec[:ms])
             _ltsolve(L, ms, ec[:ms])            # w = Σ⁻¹e
             _lsolve(L, ms, Hw[:ms])             # L⁻¹H (for HᵀΣ⁻¹H = (L⁻¹H)ᵀL⁻¹H)
+            if mr > 0:                          # L⁻¹ and Ω = ½(Σ⁻¹ − wwᵀ), Σ⁻¹ = L⁻ᵀL⁻¹
+                for a in range(ms):
+                    for b in range(ms):
+                        Li[a, b] = 1.0 if a == b else 0.0
+                _lsolve(L, ms, Li[:ms, :ms])
+                for a in range(ms):
+                    for b in range(ms):
+                        s = 0.0
+                        for t in range(max(a, b), ms):
+                            s += Li[t, a] * Li[t, b]
+                        Om[a, b] = 0.5 * (s - ec[a, 0] * ec[b, 0])
             for a in range(ms):
                 ia = idx[a]
                 wm[ia] = ec[a, 0]
@@ -580,6 +601,9 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
                 LW[r_, c] = 0.5 * Af[r_, c]
                 LW[r_, n + c] = T[r_, c]
         _mm(Phi, Km, PK)
+        for r_ in range(n):
+            for a in range(mr):
+                LW[r_, 2 * n + a] = 0.5 * PK[r_, a]
         for l in range(n):
             s = 0.0
             for a in range(m):
@@ -629,6 +653,16 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
                 e1[a, i] += pl * h
                 hw[l, i] += wa * h
                 g[i] += gs * h
+        for t in range(rpairs.shape[0] if ms > 0 else 0):
+            a, b = rpairs[t, 0], rpairs[t, 1]    # e1 += ∂R w, gradient term ⟨Ω, ∂R⟩
+            if chan[a] < 0 or chan[b] < 0:
+                continue
+            wb = wm[b]
+            om = Om[chan[a], chan[b]] if grad else 0.0
+            for i in range(pc):
+                y = dR[a, b, i]
+                e1[a, i] += wb * y
+                g[i] += om * y
         for a in range(m):
             for i in range(p):
                 de[a, j, i] = d[a, i]
@@ -713,6 +747,18 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
                     for b in range(ms):
                         for i in range(pc):
                             Z[b, a, i] += U[a, b, i]
+            # ∂R_ss: S2 += ½L⁻¹∂R_ssL⁻ᵀ (L⁻¹ lower triangular)
+            for t in range(rpairs.shape[0]):
+                a, b = chan[rpairs[t, 0]], chan[rpairs[t, 1]]
+                if a < 0 or b < 0:
+                    continue
+                for i in range(pc):
+                    y = dR[rpairs[t, 0], rpairs[t, 1], i]
+                    if y != 0.0:
+                        for a2 in range(a, ms):
+                            f = 0.5 * y * Li[a2, a]
+                            for b2 in range(b, ms):
+                                Z[b2, a2, i] += f * Li[b2, b]
             row = j * w2
             for a in range(m):
                 for b in range(a, m):
@@ -775,6 +821,19 @@ def tv_sensitivities(Phi, Gu, Gw, H, D, Q, R, dPhi, dGu, dH, dD, dGQG, mask, u, 
                         if f != 0.0:
                             for i in range(pc):
                                 Stk[n + l, r_, i] -= f * dH[a, l, i]
+            if mr > 0:                      # Stk rows 2n + b: (ΦK∂R)ᵀ, b the channels
+                for b in range(m):
+                    for r_ in range(n):
+                        for i in range(pc):
+                            Stk[2 * n + b, r_, i] = 0.0
+                for t in range(rpairs.shape[0]):
+                    b, a = rpairs[t, 0], rpairs[t, 1]
+                    if have[a] and have[b]:
+                        for r_ in range(n):
+                            f = PK[r_, a]
+                            if f != 0.0:
+                                for i in range(pc):
+                                    Stk[2 * n + b, r_, i] += f * dR[b, a, i]
             _mm(LW, Stk2, S2)
             for r_ in range(n):
                 for c in range(r_, n):
@@ -916,9 +975,12 @@ KRON_STATES = 20    # up to this n the p Lyapunov equations share one factorizat
 def steady_derivatives(ss, system, jac):
     """∂P_i from the discrete Lyapunov equation ∂P = A_f∂PA_fᵀ + C_i (docs/methods.md §3), with
 
-        C = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ − Φ(P_u∂HᵀKᵀ + K∂HP_u)Φᵀ + ∂(ΓwQΓwᵀ)     (∂R = 0: R is known)
+        C = ∂ΦP_uΦᵀ + ΦP_u∂Φᵀ − Φ(P_u∂HᵀKᵀ + K∂HP_u)Φᵀ + ΦK∂RKᵀΦᵀ + ∂(ΓwQΓwᵀ)
 
-    and ∂R̄_i = ∂HPHᵀ + H∂PHᵀ + HP∂Hᵀ. ``jac`` as returned by Model.system. All p equations
+    (∂(ΓwQΓwᵀ) = ∂ΓwQΓwᵀ + Γw∂QΓwᵀ + ΓwQ∂Γwᵀ; the ∂R term from P_u = P − KR̄Kᵀ) and
+    ∂R̄_i = ∂HPHᵀ + H∂PHᵀ + HP∂Hᵀ + ∂R. ``jac`` as returned by Model.system (∂Q, ∂R zero
+    where it has no Q, R entry); only the parameters of :func:`covariance_parameters` have
+    ∂P, ∂R̄ ≠ 0. All p equations
     at once for n ≤ KRON_STATES: (I − A_f⊗A_f) vec ∂P_i = vec C_i, one LU factorization and
     p right-hand sides (scipy's own direct method, factored once); one
     solve_discrete_lyapunov per parameter above. Returns (∂P, ∂R̄), arrays (p, n, n),
@@ -934,8 +996,11 @@ def steady_derivatives(ss, system, jac):
     if act.size == 0:
         return dP, dRbar
     dPhi, dGw, dH = (np.asarray(jac[k], dtype=float)[act] for k in ("Phi", "Gamma_w", "H"))
+    dQ, dR = (d[act] for d in noise_derivatives(jac, p, Q.shape[0], m))
+    dR = 0.5 * (dR + dR.transpose(0, 2, 1))
+    PK = Phi @ K
     C = (dPhi @ (Pu @ Phi.T) - Phi @ (Pu @ dH.transpose(0, 2, 1) @ K.T) @ Phi.T
-         + dGw @ (Q @ Gw.T))
+         + dGw @ (Q @ Gw.T) + 0.5 * (Gw @ dQ @ Gw.T + PK @ dR @ PK.T))
     C = C + C.transpose(0, 2, 1)
     if n <= KRON_STATES:
         lu = lu_factor(np.eye(n * n) - np.kron(ss.Af, ss.Af))
@@ -945,7 +1010,7 @@ def steady_derivatives(ss, system, jac):
     dP[act] = 0.5 * (X + X.transpose(0, 2, 1))
     dHPH = dH @ (P @ H.T)
     R_ = dHPH + dHPH.transpose(0, 2, 1) + H @ dP[act] @ H.T
-    dRbar[act] = 0.5 * (R_ + R_.transpose(0, 2, 1))
+    dRbar[act] = 0.5 * (R_ + R_.transpose(0, 2, 1)) + dR
     return dP, dRbar
 
 
@@ -1102,10 +1167,18 @@ def weigh_sensitivities(chunks, r, W, pat, want_info):
 
 
 def covariance_parameters(jac):
-    """Parameters that move a covariance of the filter (∂Φ, ∂Γw or ∂H ≠ 0)."""
+    """Parameters that move a covariance of the filter (∂Φ, ∂Γw, ∂H, ∂Q or ∂R ≠ 0; Q and R
+    count as zero when ``jac`` has no entry for them)."""
     p = jac["Phi"].shape[0]
     return np.any(np.concatenate([np.asarray(jac[k]).reshape(p, -1)
-                                  for k in ("Phi", "Gamma_w", "H")], axis=1) != 0.0, axis=1)
+                                  for k in ("Phi", "Gamma_w", "H", "Q", "R") if k in jac],
+                                 axis=1) != 0.0, axis=1)
+
+
+def noise_derivatives(jac, p, q, m):
+    """(∂Q (p, q, q), ∂R (p, m, m)) of ``jac``, zeros where it has none."""
+    return tuple(np.asarray(jac[k], dtype=float) if k in jac else np.zeros((p, r, r))
+                 for k, r in (("Q", q), ("R", m)))
 
 
 def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, chunk,
@@ -1114,7 +1187,8 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
     (:func:`tv_sensitivities`, all p parameters in one pass), in chunks of ``chunk``.
 
     ``weights`` None: the exact likelihood — g = Σ_k [e_kᵀΣ_k⁻¹∂e_k − ½e_kᵀΣ_k⁻¹∂Σ_kΣ_k⁻¹e_k
-    + ½tr(Σ_k⁻¹∂Σ_k)] and M = Σ ε_iᵀε_j + ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) (eq. 14 with Σ_k);
+    + ½tr(Σ_k⁻¹∂Σ_k)] and M = Σ ε_iᵀε_j + ½Σ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ) (eq. 14 with Σ_k), ∂Σ_k
+    including ∂R_ss and every sensitivity the ∂Q, ∂R of noise parameters;
     ``weights`` = (r, W): the weighting of an estimated R̄ as :func:`weigh_sensitivities`.
     Returns (g (p,), M (p, p) or None); raises FilterError if some Σ_k is not PD."""
     s = system
@@ -1125,9 +1199,11 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
     pc = int(cov.sum())
     jp = {k: np.asarray(jac[k], dtype=float)[order] for k in ("Phi", "Gamma_u", "Gamma_w",
                                                             "H", "D")}
+    dQ, dR = (d[order][:pc] for d in noise_derivatives(jac, p, s.Q.shape[0], m))
     dGQG = jp["Gamma_w"][:pc] @ (s.Q @ s.Gamma_w.T)
-    dGQG = dGQG + dGQG.transpose(0, 2, 1)
+    dGQG = dGQG + dGQG.transpose(0, 2, 1) + s.Gamma_w @ dQ @ s.Gamma_w.T
     dPhi, dH, dGQG = _stack(jp["Phi"][:pc]), _stack(jp["H"][:pc]), _stack(dGQG)
+    dR = _stack(0.5 * (dR + dR.transpose(0, 2, 1)))
     dGu, dD = _stack(jp["Gamma_u"]), _stack(jp["D"])
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
@@ -1149,8 +1225,8 @@ def tv_sensitivity_totals(system, jac, mask, pat, u, z, x0, P0, dX0, want_info, 
             de = buf("de", (m, B, p))
             eps = buf("eps", (m, B, p)) if store else np.zeros((0, 0, 0))
             A = buf("A", (B * w2, pc)) if store else np.zeros((0, 0))
-            if not tv_sensitivities(*mats, dPhi, dGu, dH, dD, dGQG, mask, u, z, k0, k1,
-                                    x, P, dX, dP, exact, store, de, eps, A, g):
+            if not tv_sensitivities(*mats, dPhi, dGu, dH, dD, dGQG, dR, mask, u, z, k0,
+                                    k1, x, P, dX, dP, exact, store, de, eps, A, g):
                 raise FilterError("innovation covariance not positive definite")
             if store:
                 E = eps.reshape(m * B, p)

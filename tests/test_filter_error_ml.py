@@ -189,16 +189,15 @@ def central_differences(problem, x, opts, step=1e-6):
     return fd
 
 
-@pytest.mark.parametrize("time", ["discrete", "continuous"])
-@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: ",".join(f"{k}={v[k]}" for k in v))
-def test_analytic_gradient_matches_central_differences(time, variant):
-    model = model_from_dict(rich_doc(time))
+def assert_gradient_matches_differences(model, variant, spread):
+    """The gradient of ``variant`` at θ_0 + spread·(normal draws) (x_0 appended when
+    estimated) against central differences of the cost, on rich_dataset."""
     # eq. 13's R̄ is the exact minimizer (envelope theorem) only when every measured sample
     # is complete, so the estimated variants get whole-sample gaps only
     data = rich_dataset(model, partial=variant.get("innovation_covariance") != "estimated")
     problem = Problem(model, data)
     opts = options(**variant)
-    theta = model.theta0 + 0.03 * np.random.default_rng(1).normal(size=model.p)
+    theta = model.theta0 + spread * np.random.default_rng(1).normal(size=model.p)
     x = theta if not opts["estimate_initial_state"] else np.concatenate(
         [theta, [0.1, -0.1, 0.05, 0.2]])
     J, g = METHOD.evaluate(problem, x, opts)
@@ -206,6 +205,12 @@ def test_analytic_gradient_matches_central_differences(time, variant):
     fd = central_differences(problem, x, opts)
     # 1e-6 relative (to the largest component; central-difference error is ~1e-9 here)
     np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+
+
+@pytest.mark.parametrize("time", ["discrete", "continuous"])
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: ",".join(f"{k}={v[k]}" for k in v))
+def test_analytic_gradient_matches_central_differences(time, variant):
+    assert_gradient_matches_differences(model_from_dict(rich_doc(time)), variant, 0.03)
 
 
 @pytest.mark.parametrize("steady", [True, False])
@@ -538,3 +543,98 @@ def test_information_matches_differences_of_an_independent_filter(steady):
     _, M = MODULE.sensitivities(problem, setup, MODULE.filter_pass(problem, setup, theta))
     ref = information_by_differences(model, data, theta, steady)
     np.testing.assert_allclose(M, ref, rtol=0, atol=1e-6 * np.max(np.abs(ref)))
+
+
+# -- noise parameters: Q and R entries in θ (docs/methods.md §3) -----------------------------
+
+def noise_doc(time="discrete", full_r=True):
+    """rich_doc with Q's diagonal and R (full 2×2 with ``full_r``, else its diagonal) as
+    parameters, beside the seven in Φ, Γu, Γw, H, D."""
+    doc = rich_doc(time)
+    doc["noise"] = {"Q": [["q1", 0.01], [0.01, "q2"]],
+                    "R": [["r1", "r12"], ["r12", "r2"]] if full_r else {"diag": ["r1", "r2"]}}
+    doc["parameters"].update({"q1": {"initial": 0.05}, "q2": {"initial": 0.04},
+                              "r1": {"initial": 0.1}, "r2": {"initial": 0.2}})
+    if full_r:
+        doc["parameters"]["r12"] = {"initial": 0.02}
+    return doc
+
+
+NOISE_VARIANTS = [
+    ("discrete", True, dict(steady_state=True)),
+    ("discrete", True, dict(steady_state=False)),
+    ("discrete", False, dict(steady_state=False, estimate_initial_state=True)),
+    ("continuous", False, dict(steady_state=True)),
+    ("continuous", True, dict(steady_state=False)),
+    ("continuous", True, dict(steady_state=True, innovation_covariance="estimated")),
+    ("discrete", False, dict(steady_state=False, innovation_covariance="estimated")),
+]
+
+
+@pytest.mark.parametrize("time, full_r, variant", NOISE_VARIANTS,
+                         ids=lambda v: v if isinstance(v, str) else str(v))
+def test_analytic_gradient_with_noise_parameters_matches_central_differences(time, full_r,
+                                                                             variant):
+    """∂Q through Γw∂QΓwᵀ, ∂R through Σ, the gain and the Riccati recursion: the analytic
+    gradient (the default sensitivity) against central differences of the cost, samples
+    and single channels missing."""
+    model = model_from_dict(noise_doc(time, full_r))
+    assert len(model.noise_parameters) == 4 + full_r
+    assert_gradient_matches_differences(model, variant, 0.01)
+
+
+@pytest.mark.parametrize("time, full_r, steady", [("discrete", True, True),
+                                                  ("discrete", True, False),
+                                                  ("continuous", False, True),
+                                                  ("continuous", False, False)])
+def test_information_with_noise_parameters_matches_differences(time, full_r, steady):
+    """The noise block and its cross terms of eq. 14 with ½ tr(Σ⁻¹∂_iΣΣ⁻¹∂_jΣ): the stacked
+    sensitivities against central differences of this file's plain_filter."""
+    model = model_from_dict(noise_doc(time, full_r))
+    data = rich_dataset(model)
+    problem = Problem(model, data)
+    theta = model.theta0 + 0.01 * np.random.default_rng(2).normal(size=model.p)
+    st = MODULE.settings(options(steady_state=steady))
+    assert st.analytic
+    setup = MODULE.Setup(problem, st)
+    _, M = MODULE.sensitivities(problem, setup, MODULE.filter_pass(problem, setup, theta))
+    ref = information_by_differences(model, data, theta, steady)
+    noise = np.isin(model.names, model.noise_parameters)
+    assert np.all(np.abs(ref[np.ix_(noise, noise)]).max(axis=1) > 0)
+    np.testing.assert_allclose(M, ref, rtol=0, atol=1e-6 * np.max(np.abs(ref)))
+
+
+def small_noise_doc(**initial):
+    """small_doc with Q and R's diagonal as parameters (start values ``initial``)."""
+    doc = small_doc()
+    doc["noise"] = {"Q": [["q"]], "R": {"diag": ["r1", "r2"]}}
+    truth = {"a": 0.6, "b": 1.0, "h": 0.9, "q": 0.02, "r1": 0.05, "r2": 0.08}
+    doc["parameters"] = {k: {"initial": initial.get(k, v), "true": v}
+                         for k, v in truth.items()}
+    return doc
+
+
+def test_noise_parameters_fit_analytic_as_perturbation_and_crb_from_information():
+    """Gauss–Newton with the analytic sensitivities (the default) and with the perturbed
+    filters reach the same optimum; the default adjoint fit's CRB is the eq. 14 information
+    (an independent filter's, by differences) — before, with noise parameters, the Hessian
+    by central differences of the adjoint gradient under eq. 14's label."""
+    truth = model_from_dict(small_noise_doc())
+    rng = np.random.default_rng(4)
+    u = square_wave(300, 9)
+    z = simulate_outputs(truth.system(truth.theta_true), u, truth.x0, rng)
+    z[40:43], z[100, 1] = np.nan, np.nan
+    data = Dataset.of([make_maneuver(u, z)])
+    model = model_from_dict(small_noise_doc(a=0.5, b=0.8, h=0.7, q=0.04, r1=0.1, r2=0.1))
+    tight = dict(tol=1e-10, max_iter=50)
+    a = METHOD.fit(Problem(model, data), options(**tight))
+    pt = METHOD.fit(Problem(model, data), options(sensitivity="perturbation", **tight))
+    assert a.converged and pt.converged, (a.message, pt.message)
+    assert a.options["sensitivity"] == "analytic"
+    assert np.all(np.abs(a.estimates - pt.estimates) / a.crb < 1e-3)
+    np.testing.assert_allclose(a.crb, pt.crb, rtol=1e-4)
+    adj = METHOD.fit(Problem(model, data), options(gradient="adjoint"))
+    assert adj.converged and adj.crb_method == "information matrix (paper eq. 14)"
+    assert "sensitivity_hessian" in adj.passes and "adjoint_hessian" not in adj.passes
+    M = information_by_differences(model, data, adj.estimates, steady=False)
+    np.testing.assert_allclose(adj.crb, np.sqrt(np.diag(np.linalg.inv(M))), rtol=1e-5)

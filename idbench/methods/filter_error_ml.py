@@ -22,16 +22,18 @@ Gradient (``gradient``):
   (idbench/adjoint.py; steady state: the DARE's adjoint is one Lyapunov equation). Driver:
   the shared quasi-Newton from H_0 = the inverse eq. 14 information at the start, which
   also judges the answer and gives the CRB (p sensitivity passes each time, counted as
-  ``*_hessian``). ML at its best.
+  ``*_hessian``; with noise parameters and ``sensitivity=perturbation`` the Hessian by
+  central differences of the adjoint gradient instead). ML at its best.
 * ``sensitivity`` (the paper's §III, MMLE3): one pass per parameter and maneuver — the
   analytic ones run together as one stacked recursion, n × p sensitivity states (BLAS 3,
-  idbench/filtering.py) — (``sensitivity``: analytic for the steady filter by default — the
-  sensitivity filter, ∂P from a discrete Lyapunov equation; the exact derivative of the
-  Riccati recursion for the time-varying one — or perturbation, one filter run at θ + δe_i
-  per parameter,
-  forward differences, δ = 1e-7·max(1, |θ_i|)), Gauss–Newton with the eq. 14 information.
+  idbench/filtering.py) — (``sensitivity``: analytic by default, noise parameters
+  included — for the steady filter the sensitivity filter, ∂P from a discrete Lyapunov
+  equation; the exact derivative of the Riccati recursion for the time-varying one — or
+  perturbation, one filter run at θ + δe_i per parameter, forward differences,
+  δ = 1e-7·max(1, |θ_i|)), Gauss–Newton with the eq. 14 information.
 
-With known Q, R (``innovation_covariance=riccati``) the gradient is exact:
+With the model's Q, R (``innovation_covariance=riccati``; entries may be noise
+parameters, whose ∂Q, ∂R enter ∂(ΓwQΓwᵀ), ∂R̄ = … + ∂R and the gain) the gradient is exact:
 Σ νᵀR̄⁻¹∂ν − ½Σ νᵀR̄⁻¹∂R̄R̄⁻¹ν + ½Σ tr(R̄⁻¹∂R̄) (R̄ → Σ_k for the time-varying filter).
 ``innovation_covariance=estimated`` is the MMLE3 relaxation: the gain still comes from the
 model's Q, R, but the weighting R̄ is eq. 13, R̄ = (1/N)Σν_kν_kᵀ (pooled over maneuvers with
@@ -42,7 +44,8 @@ gradient is exactly eq. 12 when every measured sample is complete (with partiall
 measured samples R̄ is not the exact minimizer and eq. 12 is an approximation).
 
 Step with sensitivities (Gauss–Newton): θ ← θ − M⁻¹∇J with the information of eq. 14,
-M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with known noise, + Θ⁻¹), halved while
+M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with innovation_covariance=riccati,
++ Θ⁻¹), halved while
 the cost does not fall. CRB = sqrt(diag(M⁻¹)) at the answer.
 
 ``estimate_initial_state``: each maneuver's x_0 becomes n extra parameters (the filter
@@ -62,7 +65,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from idbench.driver import Objective, ObjectiveError, Point, refuse_noise_parameters
+from idbench.driver import Objective, ObjectiveError, Point
 from idbench.errors import InputError
 from idbench.method import Method, Option
 
@@ -75,7 +78,7 @@ class FilterErrorObjective(Objective):
 
     def __init__(self, problem, options):
         from idbench.filter_ml import Setup, settings
-        st = settings(options, bool(problem.model.noise_parameters))
+        st = settings(options)
         adjoint = (options.get("gradient") or ("sensitivity" if st.estimated else "adjoint")
                    ) == "adjoint"
         if adjoint and st.estimated:
@@ -86,12 +89,13 @@ class FilterErrorObjective(Objective):
         super().__init__(problem, options)
         if adjoint:       # quasi-Newton on the adjoint gradient; eq. 14 judges the answer
             self.driver, self.curvature = "quasi-newton", "none"
-            self.has_hessian = not problem.model.noise_parameters
-            self.hessian_label = "information matrix (paper eq. 14)"
+            # the eq. 14 information where the sensitivities are analytic (noise parameters
+            # included) or there are no noise parameters; else the driver's Hessian by
+            # central differences of the adjoint gradient (and its label)
+            self.has_hessian = st.analytic or not problem.model.noise_parameters
+            if self.has_hessian:
+                self.hessian_label = "information matrix (paper eq. 14)"
             self.initial_hessian = "differences"   # H_0 = the inverse information at the start
-        elif st.analytic:   # the analytic sensitivity filters hold Q and R fixed
-            refuse_noise_parameters(problem, "filter-error-ml with analytic sensitivities",
-                                    "use sensitivity=perturbation, or smoothing-ml")
         self.setup = Setup(problem, st)
         model = problem.model
         if st.steady:
@@ -200,10 +204,10 @@ class FilterErrorML(Method):
     options = {
         "steady_state": Option(bool, False, "steady-state filter (DARE) instead of the exact "
                                "time-varying filter from x̄0, P0"),
-        "sensitivity": Option(str, None, "analytic sensitivity filters (steady or time "
-                              "varying) or one perturbed filter run per parameter (forward "
-                              "differences); default analytic, perturbation when the model "
-                              "has noise parameters", ("analytic", "perturbation")),
+        "sensitivity": Option(str, "analytic", "analytic sensitivity filters (steady or "
+                              "time varying, noise parameters included) or one perturbed "
+                              "filter run per parameter (forward differences)",
+                              ("analytic", "perturbation")),
         "innovation_covariance": Option(str, "riccati", "R̄ from the Riccati equation with the "
                                         "model's Q, R (exact gradient) or estimated by eq. 13 "
                                         "and held fixed in the θ step (MMLE3)",
