@@ -9,9 +9,9 @@ The Python API (idbench.api; imported on first use, so ``import idbench`` stays 
 """
 from __future__ import annotations
 
-__all__ = ["load_model", "load_data", "identify", "FitResult", "__version__"]
+__all__ = ["load_model", "load_data", "identify", "compare", "FitResult", "__version__"]
 
-_API = {"load_model", "load_data", "identify"}
+_API = {"load_model", "load_data", "identify", "compare"}
 
 
 def __getattr__(name):

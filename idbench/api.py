@@ -183,3 +183,25 @@ def identify(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
                for it, m in zip(items, dataset.maneuvers)] if items else None
     return run_method(model, dataset, method, pairs, sources)
 
+
+
+def compare(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
+            methods: Sequence[str] | None = None, *, options: dict | None = None,
+            repeats: int = 3, validate: Dataset | Record | Iterable[Record] | None = None,
+            weights: Sequence[float] | None = None) -> dict:
+    """``idbench compare`` from Python: every method of ``methods`` (names, NAME/LABEL or
+    plug-in paths; default :data:`idbench.comparison.DEFAULT_METHODS`) identifies the model
+    from ``data``, with ``options`` {label: {key: value}}; returns the document the command
+    writes as compare.json (:mod:`idbench.comparison`; :func:`idbench.comparison.markdown` renders
+    it)."""
+    from . import comparison as cmp
+    from .model import Model as _Model
+    if not isinstance(model, _Model):
+        model = load_model(model)
+    dataset = load_data(model, data, weights)
+    pairs = [f"{label}:{k}={_option_text(v)}" for label, kv in (options or {}).items()
+             for k, v in kv.items() if v is not None]
+    compared = cmp.entries(",".join(methods) if methods else None, pairs)
+    val = load_data(model, validate) if validate is not None else None
+    names = [m.name for m in dataset.maneuvers]
+    return cmp.compare(model, dataset, compared, repeats, val, sources=names)

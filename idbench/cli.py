@@ -116,6 +116,32 @@ def build_parser():
                    help="also write the model file with the estimates as the parameters' "
                         "initial values and a [fit] table (method, CRBs)")
 
+    p = sub.add_parser("compare", help="methods side by side on your data", formatter_class=raw,
+                       description="Identify the model from the data files with several "
+                       "methods; for each: converged, iterations, CPU (median of interleaved "
+                       "fits), the exact negative log-likelihood at its estimates (one "
+                       "yardstick for all), its distance from the best converged answer in "
+                       "CRBs, and with --validate the fit % on other data (docs/cli.md).")
+    p.lazy_epilog = methods_text
+    p.add_argument("model", help="the model file (TOML)")
+    p.add_argument("data", nargs="+", help="one CSV file per maneuver")
+    p.add_argument("--methods", metavar="A,B", help="comma-separated methods: names, "
+                   "NAME/LABEL (the same method again with its own options) or plug-in "
+                   "files PATH.py (default " + ",".join(_default_compared()) + ")")
+    p.add_argument("--option", action="append", default=[], metavar="LABEL:KEY=VALUE",
+                   help="an option of one compared method (repeatable)")
+    p.add_argument("--weight", action="append", type=_strict_float, default=[], metavar="W",
+                   help="maneuver weight, once per data file in order (default 1 each)")
+    p.add_argument("--repeats", type=_strict_int, default=3,
+                   help="timed fits per method after the first (default 3; 0: the first "
+                        "fit's CPU)")
+    p.add_argument("--validate", action="append", default=[], metavar="VAL.csv",
+                   help="a data file not used for the fit (repeatable): fit % of each "
+                        "method's model on it")
+    p.add_argument("--output", metavar="DIR", help="write compare.json, compare.csv, "
+                   "compare_parameters.csv and compare.md there (default: the tables on "
+                   "stdout)")
+
     p = sub.add_parser("validate", help="validate a fitted model on data: fit %%, whiteness, "
                        "figures", formatter_class=raw,
                        description="For each data file: the simulation from the least-squares "
@@ -236,6 +262,34 @@ def cmd_identify(args):
     return 0
 
 
+def _default_compared():
+    from .comparison import DEFAULT_METHODS
+    return DEFAULT_METHODS
+
+
+def cmd_compare(args):
+    from .api import load_data
+    from .comparison import OUTPUT_FILES, compare, entries, markdown, write
+    from .io import check_output_dir
+    from .model import load_model
+    if args.repeats < 0:
+        raise InputError("option", "--repeats", "must be ≥ 0")
+    inputs = [args.model, *args.data, *args.validate]
+    out = check_output_dir(args.output, "--output", files=OUTPUT_FILES, inputs=inputs) \
+        if args.output is not None else None
+    compared = entries(args.methods, args.option)
+    model = load_model(args.model)
+    dataset = load_data(model, args.data, args.weight or None)
+    val = load_data(model, args.validate) if args.validate else None
+    doc = compare(model, dataset, compared, args.repeats, val, sources=args.data)
+    if out is None:
+        print(markdown(doc), end="")
+        return 0
+    write(out, doc)
+    print(f"wrote {out}: " + ", ".join(OUTPUT_FILES))
+    return 0
+
+
 def cmd_validate(args):
     from .api import load_data
     from .io import check_output_dir
@@ -306,7 +360,8 @@ def cmd_report(args):
     return 0
 
 
-COMMANDS = {"list": cmd_list, "identify": cmd_identify, "validate": cmd_validate,
+COMMANDS = {"list": cmd_list, "identify": cmd_identify, "compare": cmd_compare,
+            "validate": cmd_validate,
             "simulate": cmd_simulate, "bench": cmd_bench, "report": cmd_report}
 
 
