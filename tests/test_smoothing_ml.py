@@ -142,22 +142,23 @@ def test_a_noise_covariance_not_positive_definite_at_the_start_is_an_input_error
     assert exc.value.field == "noise.R" and "positive definite" in exc.value.message
 
 
-def test_filter_error_ml_with_perturbation_sensitivities_estimates_noise_parameters_too():
+def test_filter_error_ml_sensitivities_estimate_noise_parameters_too():
+    """Gauss–Newton with the sensitivity filters reaches smoothing-ml's optimum with q and r
+    unknown: the perturbed filters, and the analytic ones (the default, which differentiate
+    Q and R too), steady and time varying."""
     model = model_from_dict(scalar_noise_doc(400))
     data = noise_data(model, 400, 3)
     ml = fit("smoothing-ml", model, data)
     fe = fit("filter-error-ml", model, data, sensitivity="perturbation")
     assert np.all(np.abs(ml.estimates - fe.estimates) / ml.crb < 0.05)
-    with pytest.raises(InputError) as exc:      # analytic sensitivities hold Q, R fixed
-        fit("filter-error-ml", model, data, steady_state="true", gradient="sensitivity",
-            sensitivity="analytic")
-    assert exc.value.field == "parameters.q" and "perturbation" in exc.value.message
-    # unset, the sensitivities are the perturbed filters for a model with noise parameters
     unset = fit("filter-error-ml", model, data, gradient="sensitivity")
-    perturbed = fit("filter-error-ml", model, data, gradient="sensitivity",
-                    sensitivity="perturbation")
-    assert unset.converged and np.array_equal(unset.estimates, perturbed.estimates)
-    assert np.all(np.abs(unset.estimates - ml.estimates) / ml.crb < 0.05)
+    analytic = fit("filter-error-ml", model, data, gradient="sensitivity",
+                   sensitivity="analytic")
+    assert unset.converged and np.array_equal(unset.estimates, analytic.estimates)
+    assert np.all(np.abs(unset.estimates - ml.estimates) / ml.crb < 0.01)
+    steady = fit("filter-error-ml", model, data, steady_state="true", gradient="sensitivity")
+    assert steady.converged, steady.message
+    assert np.all(np.abs(steady.estimates - ml.estimates) / ml.crb < 0.5)
 
 
 def test_filter_error_ml_adjoint_estimates_noise_parameters():
@@ -171,8 +172,9 @@ def test_filter_error_ml_adjoint_estimates_noise_parameters():
 
 
 def test_filter_error_ml_adjoint_with_noise_parameters_and_the_steady_filter():
-    """The steady filter's default analytic sensitivities hold Q and R fixed: with noise
-    parameters the adjoint's H_0 and CRB must not come from them (they once did: q ran off)."""
+    """With noise parameters the adjoint's H_0 and CRB come from the steady filter's
+    analytic sensitivities, which must differentiate Q and R too (when they held them fixed
+    and still gave H_0, q ran off)."""
     model = model_from_dict(scalar_noise_doc(1000))
     data = noise_data(model, 1000, 5)
     res = fit("filter-error-ml", model, data, gradient="adjoint", steady_state="true")
