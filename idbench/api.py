@@ -78,17 +78,29 @@ def _option_text(value: Any) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def _finite_cost(meth, model, dataset, options):
-    """Whether the method's cost at the start values is finite on ``dataset``."""
+def _start_cost(meth, model, dataset, options):
+    """"" where the method's cost at the start values is finite on ``dataset``, else why not
+    (the method's own message, or "cost = nan")."""
     import numpy as np
 
     from .problem import Problem
+    problem = Problem(model, dataset)
     try:
         with np.errstate(all="ignore"):
-            J, _ = meth.evaluate(Problem(model, dataset), model.theta0, options)
-        return bool(np.isfinite(J))
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-        return False
+            try:        # a method on the shared drivers: its objective's own reason
+                obj = meth.objective(problem, options)
+            except NotImplementedError:
+                J, _ = meth.evaluate(problem, model.theta0, options)
+            else:
+                J = obj.evaluate(obj.full(np.asarray(model.theta0, dtype=float)), False).cost
+        return "" if np.isfinite(J) else f"cost = {J}"
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        return str(exc) or type(exc).__name__
+
+
+def _finite_cost(meth, model, dataset, options):
+    """Whether the method's cost at the start values is finite on ``dataset``."""
+    return not _start_cost(meth, model, dataset, options)
 
 
 def start_failure(meth, model, dataset, options, sources=None):
@@ -99,7 +111,8 @@ def start_failure(meth, model, dataset, options, sources=None):
     import numpy as np
 
     from .data import Dataset, Maneuver
-    if _finite_cost(meth, model, dataset, options):
+    reason = _start_cost(meth, model, dataset, options)
+    if not reason:
         return None
     names = list(sources) if sources else [m.name for m in dataset.maneuvers]
     for j, man in enumerate(dataset.maneuvers):
@@ -123,7 +136,7 @@ def start_failure(meth, model, dataset, options, sources=None):
                           f"the cost overflows at the start values on this record's values "
                           f"(largest {value:.6g}, row {int(k) + 2}): rescale the data (units)")
     return InputError(model.source, "parameters", "the cost is not finite at the start "
-                      "values (unstable or unobservable model?)")
+                      f"values (unstable or unobservable model?): {meth.name} says: {reason}")
 
 
 def run_method(model: Model, dataset: Dataset, method: str,

@@ -18,6 +18,7 @@ not computed from a formula) and build the :class:`~idbench.result.FitResult`
 """
 from __future__ import annotations
 
+import copy
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -422,20 +423,57 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
 
 
 @contextmanager
-def hessian_passes(problem):
-    """Passes made inside are counted as KIND_hessian: they serve a Hessian (for H_0 or the
-    CRB), not the iterations (the benchmark's per-iteration CPU leaves them out)."""
+def counted_as(problem, suffix):
+    """Passes made inside are counted as KIND + suffix (they do not serve the iterations:
+    the benchmark's per-iteration CPU leaves out "_hessian" and "_check" passes)."""
     saved = dict(problem.passes)
     try:
         yield
     finally:
         for kind in list(problem.passes):
             extra = problem.passes[kind] - saved.get(kind, 0)
-            if extra and not kind.endswith("_hessian"):
+            if extra and not kind.endswith(suffix):
                 problem.passes[kind] -= extra
-                problem.passes[kind + "_hessian"] += extra
+                problem.passes[kind + suffix] += extra
                 if not problem.passes[kind]:
                     del problem.passes[kind]
+
+
+def hessian_passes(problem):
+    """Passes made inside are counted as KIND_hessian: they serve a Hessian (for H_0 or the
+    CRB), not the iterations."""
+    return counted_as(problem, "_hessian")
+
+
+GRADIENT_CHECK_STEPS = (1e-4, 1e-6)   # relative steps along the scaled direction
+GRADIENT_CHECK_TOL = 1e-3             # relative disagreement that fails the check
+
+
+def gradient_check(objective, x):
+    """A plug-in's gradient against its own cost at the start values x: ∇J·d against the
+    central difference (J(x + hd) − J(x − hd)) / 2h along a seeded random direction d
+    (scaled by max(|x_i|, 1e-3)), at two steps h, so that truncation and rounding errors
+    cannot both exceed the tolerance. "" when they agree (or the check cannot be made there:
+    a point where the cost fails), else the message that makes the fit not converged: a
+    stationary point of a wrong gradient is not an optimum. Passes counted as KIND_check."""
+    with counted_as(objective.problem, "_check"):
+        pt = safely(objective.evaluate, x, False)
+        if pt is None or pt.gradient is None or not np.all(np.isfinite(pt.gradient)):
+            return ""
+        d = np.random.default_rng(0).standard_normal(x.size) * np.maximum(np.abs(x), 1e-3)
+        gd, errs = float(pt.gradient @ d), []
+        for h in GRADIENT_CHECK_STEPS:
+            plus, minus = safely(objective.trial, x + h * d), safely(objective.trial, x - h * d)
+            if plus is None or minus is None or not np.isfinite(plus.cost - minus.cost):
+                return ""
+            fd = (plus.cost - minus.cost) / (2 * h)
+            errs.append((abs(fd - gd) / max(abs(fd), abs(gd), 1e-300), fd))
+    err, fd = min(errs)
+    if err <= GRADIENT_CHECK_TOL:
+        return ""
+    return (f"the gradient disagrees with the cost: along a random direction d at the start "
+            f"values ∇J·d = {gd:.6g}, the cost's central differences {fd:.6g} (relative "
+            f"error {err:.2g}); an answer where this gradient vanishes is not an optimum")
 
 
 def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="identity",
@@ -501,10 +539,11 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
                       else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor,
                       iteration=entry)
     trace, iterations, updates = list(qn.trace), qn.iterations, qn.updates
-    hess = None
-    if stop == "optimal" or crb == "hessian":
+    hess, exact = None, None
+    started = qn.gradient is not None   # no gradient: the cost failed at the start values
+    if started and (stop == "optimal" or crb == "hessian"):
         hess = exact_hessian(qn.theta)
-    for _ in range(POLISH_ROUNDS if stop == "optimal" else 0):
+    for _ in range(POLISH_ROUNDS if stop == "optimal" and started else 0):
         opt = optimality(hess, qn.gradient, held_at_bounds(qn.theta, qn.gradient, *bounds))[1]
         if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
             break   # optimal, out of iterations, or no Hessian to restart from
@@ -557,7 +596,7 @@ def build_result(method, objective, run, crb_method=None):
     crb, message = run.crb, run.message
     if crb is None:
         crb, message = curvature_crb(objective, run.point, message)
-    x0s = tuple(objective.initial_states(run.point)) if run.point is not None else ()
+    x0s = tuple(objective.initial_states(run.point) or ()) if run.point is not None else ()
     message += objective.note
     return FitResult(method=method.name, names=problem.model.names,
                      estimates=np.array(run.x[:p], dtype=float), crb=np.asarray(crb)[:p],
@@ -588,4 +627,13 @@ def drive(method, objective, options):
                                stop=stop)
     else:
         raise ValueError(f"{method.name}: unknown driver {driver!r}")
-    return build_result(method, objective, run)
+    result = build_result(method, objective, run)
+    if not type(method).__module__.startswith("idbench.methods."):
+        # a plug-in: its gradient is checked once (idbench's own are checked by its tests)
+        wrong = gradient_check(objective, objective.start())
+        result = copy.copy(result)     # (not dataclasses.replace: no second __post_init__)
+        object.__setattr__(result, "passes", dict(objective.problem.passes))
+        if wrong:
+            object.__setattr__(result, "converged", False)
+            object.__setattr__(result, "message", wrong + "; " + result.message)
+    return result

@@ -141,12 +141,15 @@ def time_methods(scenario, variant, seed, methods, repeats, batch=None):
     for m in methods:
         jobs[(m, "gradient")], jobs[(m, "total")] = gradient[m], total[m]
     with timing.one_thread():
-        timing.warm_up(gradient)
+        first = timing.warm_up(gradient)
         results = timing.warm_up(total)
         batches = {(m, "gradient"): batch or timing.batch_size(*gradient[m]) for m in methods}
         samples = timing.interleaved(jobs, repeats, batches,
                                      groups=[[(m, "gradient"), (m, "total")] for m in methods])
     stats = {k: (*timing.quartiles(xs), len(xs)) for k, xs in samples.items()}
+    for m in methods:       # an evaluation that failed at the start is not a gradient's time
+        if first[m][1] is None or not math.isfinite(first[m][0]):
+            stats[(m, "gradient")] = (math.nan, math.nan, math.nan, 0)
     return stats, results, model
 
 
@@ -230,10 +233,17 @@ def validation_rows(scenario, variant, model, fits, seed):
 
 
 def available(methods):
-    """The methods (or "METHOD/LABEL" bench labels) whose method can run here."""
+    """The methods (or "METHOD/LABEL" bench labels) whose method can run here, and the
+    plug-in files PATH.py given (checked by the command before anything runs; a missing
+    one fails the campaign's first fit, never dropped in silence)."""
     reg = registry()
-    return [m for m in methods if m.split("/", 1)[0] in reg
-            and reg[m.split("/", 1)[0]].cls is not None]
+    return [m for m in methods if m.endswith(".py") or (
+        m.split("/", 1)[0] in reg and reg[m.split("/", 1)[0]].cls is not None)]
+
+
+def _ratio(a, b):
+    """a / b, NaN where b is not a positive number (a method that never ran)."""
+    return a / b if b > 0 else math.nan
 
 
 def timed_variant(scenario, variant, methods, seed, repeats, claims):
@@ -258,9 +268,9 @@ def timed_variant(scenario, variant, methods, seed, repeats, claims):
                 if base_m in subjects:
                     continue
                 if measure == "iteration":
-                    ratio = per_iter[si] / per_iter[base_m]
+                    ratio = _ratio(per_iter[si], per_iter[base_m])
                 else:
-                    ratio = stats[(si, measure)][0] / stats[(base_m, measure)][0]
+                    ratio = _ratio(stats[(si, measure)][0], stats[(base_m, measure)][0])
                 paper = (paper_ratio(claims, measure, si, base_m, variant) if si == RATIO_METHOD
                          else math.nan)
                 rows["ratios"].append([scenario.name, variant, measure, si, base_m, ratio,

@@ -20,7 +20,24 @@ from .io import atomic_write, read_json, save_figure
 from .scenario import MANIFEST, REFERENCE, SECTIONS, iteration_claims
 
 SHORT = {"smoothing-id": "SI", "filter-error-ml": "ML", "augmented-smoother": "NL"}
-COLORS = {"smoothing-id": "C3", "filter-error-ml": "C0", "augmented-smoother": "C2"}
+COLORS = {"smoothing-id": "C3", "filter-error-ml": "C0", "augmented-smoother": "C2",
+          "smoothing-ml": "C4", "output-error": "C5", "equation-error": "C7", "em": "C8",
+          "statsmodels-ml": "C9"}
+SPARE_COLORS = ("C1", "C6", "black", "gold", "navy", "lime", "teal", "maroon", "orchid",
+                "olive", "slategray", "coral")
+
+
+def method_colors(methods):
+    """{method: colour} for one figure: the shipped methods' own (the same in every figure),
+    each other method or bench label (plug-ins, "NAME/LABEL" variants) the next spare colour
+    that no method of this figure has, so that no two lines share one (cycling only beyond
+    the spares)."""
+    methods = list(dict.fromkeys(methods))
+    out = {m: COLORS[m] for m in methods if m in COLORS}
+    spare = [c for c in SPARE_COLORS if c not in out.values()]
+    for k, m in enumerate(m for m in methods if m not in out):
+        out[m] = spare[k % len(spare)]
+    return out
 GENERIC = ["estimates", "monte-carlo", "initial-states", "modes", "validation", "fig1", "fig2"]
 FIGURE_FILES = {"fig1": "fig1_gradients.png", "fig2": "fig2_convergence.png",
                 "validation": "fig3_4_validation.png"}
@@ -370,6 +387,7 @@ def _validation(res, spec):
     outs = list(dict.fromkeys(vv.output))
     fig, axes = plt.subplots(len(outs), len(mans), figsize=(3.6 * len(mans), 2.6 * len(outs)),
                              squeeze=False, sharex=True)
+    colors = method_colors(m for m in vv.model if m not in ("data", "truth", "start"))
     for j, man in enumerate(mans):
         for i, o in enumerate(outs):
             ax = axes[i][j]
@@ -377,7 +395,7 @@ def _validation(res, spec):
                                                                              sort=False):
                 style = dict(data=dict(color="0.6", lw=0.8), truth=dict(color="k", lw=1.2),
                              start=dict(color="C1", ls=":", lw=1.2)).get(
-                    lab, dict(lw=1.2, color=COLORS.get(lab), ls="--"))
+                    lab, dict(lw=1.2, color=colors.get(lab), ls="--"))
                 ax.plot(g.time, g.value, label=lab, **style)
             ax.set(title=f"{man}: {o}" if i == 0 else o, xlabel="t (s)" if i else "")
     axes[0][0].legend(fontsize=7)
@@ -423,15 +441,22 @@ def _fig1(res, spec):
     fig, axes = plt.subplots(1, len(methods), figsize=(4.8 * len(methods), 4.4),
                              squeeze=False)
     length = 0.5 * (np.ptp(contours.x) + np.ptp(contours.y))
+    colors = method_colors(first.method)
     for ax, m in zip(axes[0], methods):
         c = contours[contours.method == m]
         xs, ys = np.unique(c.x), np.unique(c.y)
         Z = c.pivot_table(index="y", columns="x", values="cost").values
-        levels = np.unique(np.quantile(Z[np.isfinite(Z)], np.linspace(0.02, 0.9, 14)))
-        cs = ax.contour(xs, ys, Z, levels=levels, cmap="viridis", linewidths=0.8)
-        cb = fig.colorbar(cs, ax=ax, shrink=0.9)
-        cb.set_label(f"J ({SHORT.get(m, m)})", fontsize=8)
-        cb.ax.tick_params(labelsize=7)
+        finite = Z[np.isfinite(Z)]
+        levels = np.unique(np.quantile(finite, np.linspace(0.02, 0.9, 14))) if finite.size \
+            else finite
+        if levels.size >= 2:
+            cs = ax.contour(xs, ys, Z, levels=levels, cmap="viridis", linewidths=0.8)
+            cb = fig.colorbar(cs, ax=ax, shrink=0.9)
+            cb.set_label(f"J ({SHORT.get(m, m)})", fontsize=8)
+            cb.ax.tick_params(labelsize=7)
+        else:       # one method's cost must not take the figure down for all
+            ax.text(0.5, 0.5, "cost not finite on the grid" if not finite.size else
+                    "cost constant on the grid", transform=ax.transAxes, ha="center")
         handles = []
         for k, (_, row) in enumerate(first.iterrows()):
             g = np.array([row[f"grad_{px}"], row[f"grad_{py}"]], float)
@@ -440,7 +465,7 @@ def _fig1(res, spec):
                 continue
             d = -g / np.linalg.norm(g)
             tip = x0 + d * length * (0.28 - 0.05 * k)     # nested lengths: every tip shows
-            color = COLORS.get(row.method, f"C{k + 4}")
+            color = colors[row.method]
             ax.annotate("", xy=tuple(tip), xytext=tuple(x0),
                         arrowprops=dict(arrowstyle="-|>", lw=1.8, color=color,
                                         shrinkA=0, shrinkB=0))
@@ -476,14 +501,15 @@ def _fig2(res, spec):
     if par is None or f"theta_{par}" not in sel:
         return []
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    colors = method_colors(sel.method)
     for m, grp in sel.groupby("method", sort=False):
         J = grp.cost.to_numpy(float)
         drop = J[0] - J[-1]
         if len(J) > 1 and drop > 0:
             rel = (J - J[-1]) / drop
             keep = rel > 0
-            a1.plot(grp.iteration[keep], rel[keep], "o-", label=m, color=COLORS.get(m))
-        a2.plot(grp.iteration, grp[f"theta_{par}"], "o-", label=m, color=COLORS.get(m))
+            a1.plot(grp.iteration[keep], rel[keep], "o-", label=m, color=colors[m])
+        a2.plot(grp.iteration, grp[f"theta_{par}"], "o-", label=m, color=colors[m])
     est = res.of("estimates", spec["name"])
     truth = est[est.parameter == par].truth if est is not None else pd.Series([], dtype=float)
     if len(truth) and np.isfinite(truth.iloc[0]):
@@ -493,7 +519,7 @@ def _fig2(res, spec):
     a1.text(0.02, 0.02, "J_final: the last iterate's cost (not drawn: 0)",
             transform=a1.transAxes, fontsize=7, color="0.3")
     a2.set(xlabel="iteration", ylabel=par, title=f"(b) convergence of {par}")
-    a1.legend(fontsize=8)
+    a1.legend(fontsize=8, loc="upper right")       # the J_final note sits lower left
     a2.legend(fontsize=8)
     for ax in (a1, a2):
         ax.xaxis.get_major_locator().set_params(integer=True)
@@ -607,8 +633,9 @@ def _scaling_section(res):
         if not len(part):
             ax.set_visible(False)
             continue
+        colors = method_colors(part.method)
         for m, g in part.groupby("method", sort=False):
-            ax.plot(g[xcol], g.seconds, "o-", label=m, color=COLORS.get(m))
+            ax.plot(g[xcol], g.seconds, "o-", label=m, color=colors[m])
         ax.set(xscale="log", yscale="log", xlabel=xcol, ylabel="CPU s per gradient",
                title=f"vs {xcol} (" + (f"N = {part.N.iloc[0]}" if study == "p" else
                                        f"p = {part.p.iloc[0]}") + ")")

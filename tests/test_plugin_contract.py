@@ -168,7 +168,8 @@ def test_gauss_newton_template_is_a_working_method_that_agrees_with_output_error
     assert np.all(np.abs(res.estimates - ref.estimates) < 1e-3 * ref.crb)
     np.testing.assert_allclose(res.crb, ref.crb, rtol=1e-6)
     assert res.cost == pytest.approx(ref.cost, rel=1e-9)
-    assert set(res.passes) == {"simulation", "sensitivity"}
+    assert set(res.passes) == {"simulation", "sensitivity", "simulation_check",
+                               "sensitivity_check"}    # the plug-in gradient check apart
 
 
 def test_a_method_file_in_an_IDBENCH_METHODS_folder_is_found(tmp_path, monkeypatch,
@@ -238,3 +239,97 @@ def test_the_documented_entry_point_group_is_the_one_discovery_reads():
     text = (ROOT / "docs" / "plugins.md").read_text()
     assert '[project.entry-points."idbench.methods"]' in text
     assert 'group="idbench.methods"' in Path(idm.__file__).read_text()
+
+
+def test_bench_runs_a_plug_in_file_given_in_methods(tmp_path, fresh_registry):
+    """bench --methods NAME,PATH.py fits the plug-in beside the shipped method on the same
+    data (it once passed the check and was then dropped without a word)."""
+    import csv
+    path = write_plugin(tmp_path, "mine", "mine-method")
+    out = tmp_path / "out"
+    assert main(["bench", "scalar-doublet", "--quick", "--seeds", "2", "--methods",
+                 f"smoothing-id,{path}", "--output", str(out)]) == 0
+    with open(out / "runs.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["method"] for r in rows} == {"smoothing-id", str(path)}
+    assert sum(r["method"] == str(path) for r in rows) == 4      # 2 variants × 2 seeds
+
+
+def test_every_line_of_a_figure_has_its_own_colour():
+    """report.method_colors: the shipped methods keep theirs in every figure; labels and
+    plug-ins get spare colours no other method of the figure has (fig. 2 once drew
+    filter-error-ml and smoothing-ml both blue)."""
+    from idbench.report import COLORS, method_colors
+    methods = list(COLORS) + ["smoothing-id/newton", "filter-error-ml/adjoint", "/x/mine.py"]
+    colors = method_colors(methods)
+    assert len(set(colors.values())) == len(methods)
+    assert all(colors[m] == c for m, c in COLORS.items())
+    assert method_colors(["smoothing-ml", "filter-error-ml"]) == {
+        "smoothing-ml": COLORS["smoothing-ml"], "filter-error-ml": COLORS["filter-error-ml"]}
+
+
+FAILING = '''
+from idbench.driver import Objective, ObjectiveError
+from idbench.method import Method
+
+
+class Failing(Objective):
+    curvature = "none"
+
+    def evaluate(self, x, curvature=True):
+        raise ObjectiveError("my model cannot be evaluated here")
+
+    trial = evaluate
+
+
+class FailingMethod(Method):
+    name = "failing-method"
+    summary = "raises ObjectiveError everywhere"
+    driver = "quasi-newton"
+
+    def objective(self, problem, options):
+        return Failing(problem, options)
+'''
+
+
+def test_a_plug_in_that_cannot_evaluate_its_start_is_said_with_its_own_reason(
+        tmp_path, capsys, fresh_registry):
+    """ObjectiveError at the start values: identify names the method and its message (exit
+    2, one line); bench fits it as converged=False beside the others instead of crashing
+    (the quasi-Newton driver once polished a point without a gradient: TypeError)."""
+    import csv
+    path = tmp_path / "failing.py"
+    path.write_text(FAILING)
+    scalar = ROOT / "examples" / "scalar"
+    code = main(["identify", str(scalar / "model.toml"), str(scalar / "doublet.csv"),
+                 "--method", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "failing-method says: my model cannot be evaluated here" in err
+    out = tmp_path / "out"
+    assert main(["bench", "scalar-doublet", "--quick", "--seeds", "2", "--methods",
+                 f"smoothing-id,{path}", "--output", str(out)]) == 0
+    with open(out / "runs.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == str(path)]
+    assert len(rows) == 4 and all(r["converged"] == "False" for r in rows)
+
+
+@pytest.mark.parametrize("scale, converged", [(1.0, True), (2.0, False), (1.01, False)])
+def test_a_plug_in_gradient_that_disagrees_with_its_cost_is_not_converged(
+        tmp_path, fresh_registry, scale, converged):
+    """The driver checks a plug-in's gradient once against central differences of its own
+    cost (driver.gradient_check): the template copied unchanged passes; its gradient scaled
+    by 2 (or by 1.01) stops at the right θ̂ or a wrong one, but is never "optimal". The
+    check's passes are counted apart (KIND_check)."""
+    src = (ROOT / "idbench" / "methods" / "template_method.py").read_text()
+    line = "        return Point(x, float(J), grad, data=tuple(x0s))"
+    assert line in src
+    src = src.replace(line, line.replace("grad,", f"{scale!r} * grad,"))
+    src = src.replace('name = "template"', 'name = "scaled-gradient"')
+    path = tmp_path / "scaled.py"
+    path.write_text(src)
+    meth = get_method(str(path))
+    res = meth.fit(scalar_problem(), meth.parse_options({"crb": "hessian"}))
+    assert res.converged is converged, res.message
+    assert res.message.startswith("the gradient disagrees") is (not converged)
+    assert res.passes.get("smoother_check", 0) == 5       # 1 evaluation + 2 × 2 trials
