@@ -209,10 +209,22 @@ def test_default_crb_is_the_information_of_the_same_likelihood():
     assert_same_optimum(res, hess, crb_units=1e-3)
 
 
-def test_noise_parameters_fall_back_to_the_hessian():
-    """The analytic sensitivities hold Q and R fixed: with noise parameters the default CRB
-    is the Hessian by differences, and says so."""
+def test_noise_parameters_crb_is_the_information_and_a_diffuse_p0_the_hessian():
+    """With noise parameters the default CRB is still the eq. 14 information of the same
+    likelihood (the analytic sensitivities differentiate Q and R): sqrt(diag M⁻¹) of the
+    independent filter by differences; with a diffuse P_0 (no exact filter) the Hessian by
+    differences, and it says so."""
+    from test_filter_error_ml import information_by_differences
     model = model_from_dict(scalar_noise_doc(200))
-    res = fit("smoothing-ml", model, noise_data(model, 200, 5))
+    data = noise_data(model, 200, 5)
+    res = fit("smoothing-ml", model, data)
+    assert res.converged, res.message
+    assert res.crb_method.startswith("information matrix")
+    M = information_by_differences(model, data, res.estimates, steady=False)
+    np.testing.assert_allclose(res.crb, np.sqrt(np.diag(np.linalg.inv(M))), rtol=1e-5)
+    doc = scalar_noise_doc(200)
+    doc["initial_state"] = {"mean": [0.0], "covariance": "diffuse"}
+    diffuse = model_from_dict(doc)
+    res = fit("smoothing-ml", diffuse, data)
     assert res.converged, res.message
     assert res.crb_method.startswith("Hessian by central differences")

@@ -21,8 +21,8 @@ Gauss–Newton matrix of J* (tangent pass) with the noise parameters' columns by
 (``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); the curvature that
 judges the answer and gives the CRB: the eq. 14 information of the same likelihood from the
 exact filter's analytic sensitivities (``crb=information``, the default; p sensitivity
-passes per maneuver, counted as ``sensitivity_hessian``; where the model has noise
-parameters or a P_0 that is not proper or known, the Hessian instead), the Hessian of the
+passes per maneuver, counted as ``sensitivity_hessian``, noise parameters included; where
+P_0 is neither proper nor known, the Hessian instead), the Hessian of the
 NLL by central differences of this exact gradient (``crb=hessian``, 2p passes per maneuver,
 counted as ``smoother_hessian``), or the BFGS matrix (``crb=bfgs``, approximate).
 Passes: ``smoother`` += 1 per maneuver per evaluation (the log-determinant sweep rides
@@ -75,13 +75,10 @@ class LikelihoodObjective(Objective):
     @staticmethod
     def _has_information(problem):
         """Whether the exact time-varying Kalman filter of the same likelihood
-        (idbench.filter_ml, analytic sensitivities) can give the information: not with noise
-        parameters (its analytic sensitivities hold Q and R fixed) nor with a P_0 that is
-        neither proper nor known (the filter needs one); the CRB is then the Hessian by
-        differences."""
+        (idbench.filter_ml, analytic sensitivities, noise parameters included) can give the
+        information: not with a P_0 that is neither proper nor known (the filter needs one);
+        the CRB is then the Hessian by differences."""
         from idbench.linalg import positive_definite
-        if problem.model.noise_parameters:
-            return False
         return problem.x0_known or (problem.P0inv is not None
                                     and positive_definite(problem.P0inv))
 
@@ -132,8 +129,8 @@ class SmoothingML(Method):
                                "Riccati recursion has converged (exact to 1e-13)"),
         "crb": Option(str, "information", "Cramér–Rao bound (and the curvature that judges "
                       "the answer) from the eq. 14 information of the same likelihood (the "
-                      "exact filter's analytic sensitivities; the Hessian where the model has "
-                      "noise parameters or a diffuse P0), from the Hessian of the NLL by "
+                      "exact filter's analytic sensitivities, noise parameters included; the "
+                      "Hessian where P0 is diffuse), from the Hessian of the NLL by "
                       "central differences of the exact gradient (2p passes), or from the "
                       "final BFGS matrix (approximate)", ("information", "hessian", "bfgs")),
         "initial_hessian": Option(str, "auto", "H_0 of the rank-two update: the identity, "
