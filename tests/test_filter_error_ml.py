@@ -576,11 +576,12 @@ NOISE_VARIANTS = [
 def test_analytic_gradient_with_noise_parameters_matches_central_differences(time, full_r,
                                                                              variant):
     """∂Q through Γw∂QΓwᵀ, ∂R through Σ, the gain and the Riccati recursion: the analytic
-    gradient (the default sensitivity) against central differences of the cost, samples
-    and single channels missing."""
+    gradient against central differences of the cost, samples and single channels
+    missing (analytic named: it was refused with noise parameters, and unset meant the
+    perturbed filters, whose forward differences also pass this tolerance)."""
     model = model_from_dict(noise_doc(time, full_r))
     assert len(model.noise_parameters) == 4 + full_r
-    assert_gradient_matches_differences(model, variant, 0.01)
+    assert_gradient_matches_differences(model, dict(variant, sensitivity="analytic"), 0.01)
 
 
 @pytest.mark.parametrize("time, full_r, steady", [("discrete", True, True),
