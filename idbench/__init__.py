@@ -4,7 +4,7 @@ The Python API (idbench.api; imported on first use, so ``import idbench`` stays 
 
     import idbench
     model = idbench.load_model("model.toml")
-    fit = idbench.identify(model, idbench.load_data(model, ["m1.csv"]), method="smoothing-id")
+    fit = idbench.identify(model, idbench.load_data(model, ["m1.csv"]), method="smoothing-ml")
     print(fit.summary())
 """
 from __future__ import annotations

@@ -177,11 +177,11 @@ def run_method(model: Model, dataset: Dataset, method: str,
 
 
 def identify(model: Model | PathLike, data: Dataset | Record | Iterable[Record],
-             method: str = "smoothing-id", *, weights: Sequence[float] | None = None,
+             method: str = "smoothing-ml", *, weights: Sequence[float] | None = None,
              **options: Any) -> FitResult:
     """Identify the model's parameters from the data (paths, DataFrames or a Dataset) with
-    ``method`` (``idbench list``; default smoothing-id) and its options as keywords
-    (``crb="hessian"``, ``steady_state=True``, ``max_iter=30``; checked like
+    ``method`` (``idbench list``; default smoothing-ml, the exact likelihood) and its options
+    as keywords (``crb="hessian"``, ``steady_state=True``, ``max_iter=30``; checked like
     ``--option KEY=VALUE``). Returns the :class:`~idbench.result.FitResult` — ``summary()``,
     ``to_frame()``, ``conf_int()``, ``simulate()``, ``validate()``, ``save_model()``,
     ``to_json()`` (the command's JSON)."""

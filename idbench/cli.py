@@ -61,7 +61,7 @@ def methods_text(options=True):
     ``options``, each method's options: values, default, meaning."""
     from .method import COMMON_OPTIONS, registry
     reg = sorted(registry().items())
-    lines = ["methods (--method NAME, default smoothing-id; or a plug-in file PATH.py):"]
+    lines = ["methods (--method NAME, default smoothing-ml; or a plug-in file PATH.py):"]
     for name, entry in reg:
         summary = entry.cls.summary if entry.cls else f"unavailable: {entry.reason}"
         lines.append(_wrap(f"{name}: {summary}", "  "))
@@ -104,8 +104,8 @@ def build_parser():
     p.lazy_epilog = methods_text
     p.add_argument("model", help="the model file (TOML; a scenario file works too)")
     p.add_argument("data", nargs="+", help="one CSV file per maneuver")
-    p.add_argument("--method", default="smoothing-id",
-                   help="a method below, or a plug-in file PATH.py (default smoothing-id)")
+    p.add_argument("--method", default="smoothing-ml",
+                   help="a method below, or a plug-in file PATH.py (default smoothing-ml)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a method option (repeatable; each key once), below")
     p.add_argument("--weight", action="append", type=_strict_float, default=[], metavar="W",

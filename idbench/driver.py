@@ -109,12 +109,14 @@ def verdict(C, g, names, label, held=None):
 
 def judge(converged, message, C, g, names, label, stop, held=None):
     """The answer's verdict for a run that stopped with (converged, message): the CRB and
-    optimality from curvature C; with ``stop="optimal"`` converged also needs the
-    first-order test (:func:`verdict`). Returns (converged, message, crb, optimality)."""
+    optimality from curvature C; converged needs the first-order test (:func:`verdict`) as
+    well as the stopping rule, whichever rule stopped the run (``stop="paper"`` only decides
+    when the iterations end: J unchanged in four digits short of the optimum is not
+    converged). Returns (converged, message, crb, optimality)."""
     crb, opt, optimal, said = verdict(C, g, names, label, held)
     if stop == "optimal" and converged and optimal:
         return True, said, crb, opt
-    return converged and (optimal or stop != "optimal"), message + "; " + said, crb, opt
+    return converged and optimal, message + "; " + said, crb, opt
 
 
 class ObjectiveError(ArithmeticError):
@@ -561,6 +563,9 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
             converged, message, hess, qn.gradient, objective.names, "Hessian", stop,
             held_at_bounds(qn.theta, qn.gradient, *bounds))
     cov = covariance(hess) if crb != "bfgs" else None
+    if hess is None and started:
+        message += ("; optimality not checked (stop=paper with crb=bfgs computes no exact "
+                    "curvature: converged means the paper's rule only)")
     if crb == "bfgs" and updates == 0 and H0 is None:
         bounds = np.full(objective.size, np.inf)   # H is still the identity: no bound
         message += "; no rank-two update was made: CRB unknown (use crb=hessian)"

@@ -8,7 +8,7 @@ prior term ½(θ − θ_0)ᵀΘ⁻¹(θ − θ_0) of docs/methods.md §2:
 * ``jax-ml-exact`` — the exact time-varying filter-error likelihood (docs/methods.md §3,
   ``steady_state=false``): the Kalman filter from (x̄_0, P_0) with covariance propagation,
   J = ½Σ_k(e_kᵀΣ_k⁻¹e_k + ln|Σ_k|), Σ_k = HP_{k|k−1}Hᵀ + R (Cholesky factors, no inverse);
-  the function filter-error-ml (exact) and, up to ½M_s ln 2π, smoothing-ml minimize;
+  the function filter-error-ml (exact) and smoothing-ml minimize (both without ½M_s ln 2π);
 * ``jax-ml-steady`` — the steady-state likelihood (§3, ``steady_state=true``): P from the
   filter DARE, solved inside JAX by a fixed count (:data:`DOUBLING_STEPS`) of
   structure-preserving doubling steps (:func:`dare_doubling`) and differentiated through

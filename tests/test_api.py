@@ -114,7 +114,8 @@ def test_discrete_poles():
 
 
 def test_summary_frame_conf_int():
-    fit = idbench.identify(SCALAR / "model.toml", [SCALAR / "doublet.csv"], crb="hessian")
+    fit = idbench.identify(SCALAR / "model.toml", [SCALAR / "doublet.csv"], "smoothing-id",
+                           crb="hessian")
     frame = fit.to_frame()
     assert list(frame.index) == ["a", "h"]
     assert list(frame.columns) == ["estimate", "crb", "z", "p_value", "lower", "upper"]

@@ -328,7 +328,7 @@ def test_cli_identify_end_to_end(tmp_path, capsys):
     # fraction of the CRB (the paper's four-digit rule stops both a little early)
     si_out = tmp_path / "si.json"
     assert cli.main(["identify", str(tmp_path / "model.toml"), str(tmp_path / "doublet.csv"),
-                     "--output", str(si_out)]) == 0
+                     "--method", "smoothing-id", "--output", str(si_out)]) == 0
     si = json.loads(si_out.read_text())["parameters"]
     for name, par in doc["parameters"].items():
         assert abs(par["estimate"] - si[name]["estimate"]) < 0.05 * par["crb"], name

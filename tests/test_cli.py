@@ -26,7 +26,7 @@ def test_identify_prints_contract_json(capsys, tmp_path):
     doc = json.loads(out)
     assert set(doc) >= {"method", "converged", "iterations", "cost", "parameters",
                         "initial_states", "cpu_seconds", "passes", "message"}
-    assert doc["method"] == "smoothing-id" and doc["converged"] is True
+    assert doc["method"] == "smoothing-ml" and doc["converged"] is True   # the default
     assert set(doc["parameters"]) == {"a", "h"}
     assert all(set(v) == {"estimate", "crb"} for v in doc["parameters"].values())
     assert doc["passes"]["smoother"] > doc["iterations"]
