@@ -207,8 +207,9 @@ def markdown(doc):
     ref = doc["reference"]
     lines += ["", f"NLL: {doc['yardstick']}; ΔNLL against {ref or 'no converged method'}; "
               f"shift: max |θ̂ − θ̂_ref| / CRB_ref over the parameters (ref = {ref}). CPU: "
-              f"median of {doc['repeats']} interleaved fits, process CPU, one BLAS thread. "
-              "ΔNLL is 0 by construction only for a method that maximizes this likelihood "
+              + (f"median of {doc['repeats']} interleaved fits, process CPU, one BLAS thread. "
+                 if doc["repeats"] else "the first fit's process CPU (compilation apart). ")
+              + "ΔNLL is 0 by construction only for a method that maximizes this likelihood "
               "(smoothing-ml; filter-error-ml with the exact filter and this P0); the others "
               "minimize their own cost (smoothing-id: J*, the joint MAP of states and "
               "parameters, biased on long records; steady-state filters: a likelihood "
