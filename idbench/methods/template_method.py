@@ -11,8 +11,10 @@ equations (docs/methods.md, the paper, a textbook) — and how passes are counte
 
     J_T(θ) = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j J*_j(θ)        (docs/methods.md §2)
     ∇J_T  from one smoother pass per maneuver (paper eq. 7)
-    driver "quasi-newton": BFGS from H_0 = I (paper eq. 10, B4); CRB from the final BFGS
-    matrix (eq. 36) or, with crb=hessian, the Hessian by central differences of ∇J_T
+    driver "quasi-newton": BFGS from H_0 = I (paper eq. 10, B4); CRB from the Hessian by
+    central differences of ∇J_T (crb=hessian, the default: the same Hessian the optimality
+    test of stop=optimal computes anyway) or from the final BFGS matrix (crb=bfgs, eq. 36;
+    approximate)
 
 Pass counting: ``smoother`` += 1 per maneuver per evaluation (cost and gradient together).
 """
@@ -85,8 +87,9 @@ class TemplateMethod(Method):
     # Declared options (max_iter and tol are always there). Users pass --option KEY=VALUE;
     # the quasi-Newton driver reads "crb" and "initial_hessian" when they are declared.
     options = {
-        "crb": Option(str, "bfgs", "CRB from the final BFGS matrix or from the Hessian by "
-                      "central differences of the exact gradient", ("bfgs", "hessian")),
+        "crb": Option(str, "hessian", "CRB from the Hessian by central differences of the "
+                      "exact gradient or from the final BFGS matrix (approximate)",
+                      ("hessian", "bfgs")),
     }
 
     def objective(self, problem, options):
