@@ -200,7 +200,12 @@ def registry():
     for folder in [Path(p) for p in os.environ.get("IDBENCH_METHODS", "").split(os.pathsep) if p]:
         for path in sorted(folder.glob("*.py")):
             if not path.name.startswith(("_", "template_")):
-                found.update((e.name, e) for e in _file_entries(path))
+                for e in _file_entries(path):
+                    old = found.get(e.name)
+                    if old is not None and old.origin.startswith("entry point idbench.methods."):
+                        print(f"idbench: warning: plug-in {path} replaces idbench's own method "
+                              f"{e.name!r} (rename it to compare the two)", file=sys.stderr)
+                    found[e.name] = e
     _REGISTRY = found
     return found
 

@@ -333,3 +333,15 @@ def test_a_plug_in_gradient_that_disagrees_with_its_cost_is_not_converged(
     assert res.converged is converged, res.message
     assert res.message.startswith("the gradient disagrees") is (not converged)
     assert res.passes.get("smoother_check", 0) == 5       # 1 evaluation + 2 × 2 trials
+
+
+def test_a_folder_plug_in_that_shadows_a_shipped_method_is_said(tmp_path, monkeypatch,
+                                                                  capsys, fresh_registry):
+    """A later source replaces an earlier one of the same name (documented); replacing one
+    of idbench's own methods is said on stderr, so that nobody benchmarks someone else's
+    code under the paper's name without knowing."""
+    path = write_plugin(tmp_path, "shadow", "smoothing-id")
+    monkeypatch.setenv("IDBENCH_METHODS", str(tmp_path))
+    assert registry()["smoothing-id"].origin == str(path)
+    err = capsys.readouterr().err
+    assert f"plug-in {path} replaces idbench's own method 'smoothing-id'" in err
