@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, quote
 
 
 @dataclass(frozen=True)
@@ -142,6 +142,20 @@ def _blank(row):
     return len(row) <= 1 and not "".join(row).strip()
 
 
+SEPARATORS = {";": "semicolons", "\t": "tabs", "|": "vertical bars"}
+
+
+def _not_comma_separated(path, header):
+    """InputError when a one-column header holds another separator (a CSV file written
+    with semicolons or tabs: its columns would be 'missing')."""
+    if len(header) == 1:
+        for sep, what in SEPARATORS.items():
+            if sep in header[0]:
+                raise InputError(path, "header", f"not comma-separated: the header "
+                                 f"{quote(header[0], 60)} is one column with {what} in it; "
+                                 "idbench reads columns separated by commas")
+
+
 def read_columns(path, required, missing_ok=(), optional=()):
     """{name: float array} of the columns ``required`` (and ``optional`` ones present) of
     a CSV file, read in chunks of :data:`CHUNK` rows; columns in ``missing_ok`` may have
@@ -164,6 +178,7 @@ def read_columns(path, required, missing_ok=(), optional=()):
                 raise InputError(path, "", "empty file (no header)")
             for name in required:
                 if name not in header:
+                    _not_comma_separated(path, header)
                     raise InputError(path, name, "column missing")
             if len(set(header)) != len(header):
                 raise InputError(path, "header", "column names repeat")

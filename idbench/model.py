@@ -11,6 +11,7 @@ through it with the Fréchet adjoint (one ``expm_frechet`` call for all paramete
 """
 from __future__ import annotations
 
+import difflib
 import math
 import re
 import tomllib
@@ -32,6 +33,8 @@ TOP_KEYS = {"name", "description", "time", "dt", "states", "inputs", "outputs", 
             "bench", "delay", "data", "fit"}
 PARAM_KEYS = {"initial", "prior_mean", "prior_std", "lower", "upper", "true"}
 DATA_KEYS = {"detrend", "keep", "offsets"}
+NOISE_KEYS = {"Q", "R"}
+INITIAL_KEYS = {"mean", "covariance"}
 DETRENDS = ("none", "mean", "linear")
 OFFSET_INPUT = "_offset"  # the constant input (1 at every sample) that carries [data] offsets
 # sizes (docs/model-files.md §8): refused before any matrix is parsed, so that a model too
@@ -375,6 +378,38 @@ def _names(src, doc, key, required=True):
     return tuple(val)
 
 
+def did_you_mean(word, known):
+    """"; did you mean 'X'?" for the known word nearest to a misspelled ``word`` (case
+    ignored), or "": the end of a message."""
+    if not isinstance(word, str):
+        return ""
+    lower = {k.lower(): k for k in known}
+    near = difflib.get_close_matches(word.lower(), list(lower), n=1, cutoff=0.6)
+    return f"; did you mean {quote(lower[near[0]])}?" if near else ""
+
+
+def _unknown(src, fld, table, known, listing=True):
+    """InputError on the first (sorted) key of ``table`` not in ``known``, at FLD.KEY: one
+    line naming the key, the known one it is nearest to and (``listing``) all known keys."""
+    extra = sorted(set(table) - set(known))
+    if extra:
+        key = extra[0]
+        known_list = f" (known: {', '.join(sorted(known))})" if listing else ""
+        raise InputError(src, f"{fld}.{key}" if fld else key,
+                         f"unknown key{known_list}{did_you_mean(key, known)}")
+
+
+def _diag(src, fld, value, rows, what):
+    """The list of ``{ diag = [...] }`` (checked: the only key, ``rows`` items)."""
+    _unknown(src, fld, value, {"diag"}, listing=False)
+    if "diag" not in value:
+        raise InputError(src, fld, "a table here must be { diag = [...] }")
+    diag = value["diag"]
+    if not isinstance(diag, list) or len(diag) != rows:
+        raise InputError(src, fld, f"diag must list {rows} {what}")
+    return diag
+
+
 def _float(src, fld, value):
     """A TOML number as a float; an integer beyond the float range is an input error."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -404,13 +439,12 @@ def _bound(src, fld, value):
 def _numeric_matrix(src, fld, value, rows, cols, symmetric_pd=False, allow_diffuse=False):
     if allow_diffuse and value == "diffuse":
         return None
+    if allow_diffuse and isinstance(value, str):
+        raise InputError(src, fld, f"must be \"diffuse\", {{ diag = [...] }} or a {rows}x{cols} "
+                         f"matrix (list of rows), got {quote(value)}"
+                         f"{did_you_mean(value, ['diffuse'])}")
     if isinstance(value, dict):
-        if set(value) != {"diag"}:
-            raise InputError(src, fld, "a table here must be { diag = [...] }")
-        diag = value["diag"]
-        if not isinstance(diag, list) or len(diag) != rows:
-            raise InputError(src, fld, f"diag must list {rows} numbers")
-        mat = np.diag([_number(src, fld, d) for d in diag])
+        mat = np.diag([_number(src, fld, d) for d in _diag(src, fld, value, rows, "numbers")])
     else:
         if not isinstance(value, list) or len(value) != rows or not all(
                 isinstance(r, list) and len(r) == cols for r in value):
@@ -432,11 +466,7 @@ def _noise_matrix(src, fld, value, rows):
     in the parameters (symmetric structure checked here, positive definiteness at every θ by
     :meth:`Model.evaluate`); ``{ diag = [...] }`` for a diagonal one."""
     if isinstance(value, dict):
-        if set(value) != {"diag"}:
-            raise InputError(src, fld, "a table here must be { diag = [...] }")
-        diag = value["diag"]
-        if not isinstance(diag, list) or len(diag) != rows:
-            raise InputError(src, fld, f"diag must list {rows} entries")
+        diag = _diag(src, fld, value, rows, "entries")
         value = [[diag[i] if i == j else 0.0 for j in range(rows)] for i in range(rows)]
     mat = _expr_matrix(src, fld, value, rows, rows)
     if not mat.entries:
@@ -479,11 +509,13 @@ def _parameter(src, name, spec):
     if not IDENTIFIER.fullmatch(name) or name.lower() in NOT_NUMBERS:
         raise InputError(src, fld, "a parameter's name must be an ASCII identifier "
                          "([A-Za-z_][A-Za-z_0-9]*, not nan or inf): expressions use it")
-    if not isinstance(spec, dict) or "initial" not in spec:
-        raise InputError(src, fld, "must be a table with an 'initial' value")
-    unknown = set(spec) - PARAM_KEYS
-    if unknown:
-        raise InputError(src, fld, f"unknown key {quote(sorted(unknown)[0])}")
+    if not isinstance(spec, dict):
+        raise InputError(src, fld, "must be a table with an 'initial' value, e.g. "
+                         "{ initial = 0.0 }")
+    _unknown(src, fld, spec, PARAM_KEYS)
+    if "initial" not in spec:
+        raise InputError(src, f"{fld}.initial", "missing (the start value; a parameter "
+                         "table must have one)")
     vals = {k: _number(src, f"{fld}.{k}", v) if k not in ("lower", "upper") else
             _bound(src, f"{fld}.{k}", v) for k, v in spec.items()}
     par = Parameter(name=name, **vals)
@@ -504,7 +536,8 @@ def _delays(src, doc, inputs):
     out = {}
     for name, d in spec.items():
         if name not in inputs:
-            raise InputError(src, f"delay.{name}", "not an input of the model")
+            raise InputError(src, f"delay.{name}", "not an input of the model"
+                             f"{did_you_mean(name, inputs)}")
         if isinstance(d, bool) or not isinstance(d, int) or d < 0:
             raise InputError(src, f"delay.{name}", f"must be an integer ≥ 0 (samples), got "
                              f"{quote(d)}")
@@ -517,10 +550,7 @@ def _data_table(src, doc, inputs, outputs):
     spec = doc.get("data", {})
     if not isinstance(spec, dict):
         raise InputError(src, "data", "must be a table")
-    unknown = set(spec) - DATA_KEYS
-    if unknown:
-        raise InputError(src, f"data.{sorted(unknown)[0]}", "unknown key (known: "
-                         f"{', '.join(sorted(DATA_KEYS))})")
+    _unknown(src, "data", spec, DATA_KEYS)
     detrend = spec.get("detrend", "none")
     if detrend not in DETRENDS:
         raise InputError(src, "data.detrend", f"must be one of {', '.join(DETRENDS)}, "
@@ -536,7 +566,8 @@ def _data_table(src, doc, inputs, outputs):
         raise InputError(src, "data.offsets", "must be a table { OUTPUT = \"PARAMETER\", … }")
     for out, v in offsets.items():
         if out not in outputs:
-            raise InputError(src, f"data.offsets.{out}", "not an output of the model")
+            raise InputError(src, f"data.offsets.{out}", "not an output of the model"
+                             f"{did_you_mean(out, outputs)}")
         if isinstance(v, bool) or not isinstance(v, (str, int, float)):
             raise InputError(src, f"data.offsets.{out}", "must be an expression in the "
                              f"parameters (a string) or a number, got {quote(v)}")
@@ -569,8 +600,9 @@ def _with_offsets(src, matrices, offsets, outputs, time, declared):
                 raise InputError(src, where, f"{exc} in {quote(v, 60)}") from None
             missing = ex.names - declared
             if missing:
-                raise InputError(src, where, f"parameter {quote(sorted(missing)[0])} is not "
-                                 "declared")
+                first = sorted(missing)[0]
+                raise InputError(src, where, f"parameter {quote(first)} is not declared"
+                                 f"{did_you_mean(first, declared)}")
             entries.append((r, col, ex))
         else:
             const[r, col] = _number(src, where, v)
@@ -581,9 +613,7 @@ def _with_offsets(src, matrices, offsets, outputs, time, declared):
 def model_from_dict(doc, source="<model>"):
     """Validate a parsed model document (docs/model-files.md) and build the :class:`Model`."""
     src = source
-    unknown = set(doc) - TOP_KEYS
-    if unknown:
-        raise InputError(src, sorted(unknown)[0], "unknown key")
+    _unknown(src, "", doc, TOP_KEYS, listing=False)
     name = doc.get("name", Path(src).stem)
     time = doc.get("time", "discrete")
     if time not in ("discrete", "continuous"):
@@ -624,7 +654,7 @@ def model_from_dict(doc, source="<model>"):
     for k in mats_doc:
         if k not in keys:
             raise InputError(src, f"matrices.{k}", f"unknown matrix for a {time} model "
-                                                   f"(expected {', '.join(keys)})")
+                             f"(expected {', '.join(keys)}){did_you_mean(k, keys)}")
     matrices = {k: _expr_matrix(src, f"matrices.{k}", mats_doc.get(k), *shapes[k]) for k in keys}
     delay = _delays(src, doc, inputs)
     data = _data_table(src, doc, inputs, outputs)
@@ -634,8 +664,9 @@ def model_from_dict(doc, source="<model>"):
                          "ignored when read)")
 
     noise = doc.get("noise", {})
-    if not isinstance(noise, dict) or set(noise) - {"Q", "R"}:
+    if not isinstance(noise, dict):
         raise InputError(src, "noise", "must be a table with Q and R")
+    _unknown(src, "noise", noise, NOISE_KEYS)
     if nq and "Q" not in noise:
         raise InputError(src, "noise.Q", "required when noises are declared")
     if "R" not in noise:
@@ -648,8 +679,9 @@ def model_from_dict(doc, source="<model>"):
     noise_exprs = {k: v for k, v in covariances.items() if v.entries}
 
     init = doc.get("initial_state", {})
-    if not isinstance(init, dict) or set(init) - {"mean", "covariance"}:
+    if not isinstance(init, dict):
         raise InputError(src, "initial_state", "must be a table with mean and covariance")
+    _unknown(src, "initial_state", init, INITIAL_KEYS)
     mean = init.get("mean", [0.0] * n)
     if not isinstance(mean, list) or len(mean) != n:
         raise InputError(src, "initial_state.mean", f"must list {n} numbers")
@@ -673,8 +705,9 @@ def model_from_dict(doc, source="<model>"):
         for r, c, ex in mat.entries:
             missing = ex.names - declared
             if missing:
-                raise InputError(src, f"{_field(key)}[{r}][{c}]",
-                                 f"parameter {quote(sorted(missing)[0])} is not declared")
+                first = sorted(missing)[0]
+                raise InputError(src, f"{_field(key)}[{r}][{c}]", f"parameter {quote(first)} "
+                                 f"is not declared{did_you_mean(first, declared)}")
             used |= ex.names
     if declared - used:
         raise InputError(src, f"parameters.{sorted(declared - used)[0]}",

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 Z95 = 1.959963984540054   # the standard normal's 97.5 % quantile
+# the optimality verdict's positive form (idbench.driver.verdict), not its "not optimal: …"
+OPTIMAL_SAID = re.compile(r"(?<!not )\boptimal: remaining Newton step (\S+) CRB")
 
 
 @dataclass(frozen=True)
@@ -55,19 +58,26 @@ class FitResult:
 
     def __post_init__(self):
         if self.converged and not np.all(np.isfinite(self.estimates)):
-            object.__setattr__(self, "converged", False)
-            object.__setattr__(self, "message", "non-finite estimates; " + self.message)
+            self._not_converged("non-finite estimates", "the estimates are not finite")
         away, to_bound = runaway(self.trace, self.names, self.bounds)
         if away:
-            object.__setattr__(self, "converged", False)
-            object.__setattr__(self, "message", "no minimum: parameters run away ("
-                               + ", ".join(away) + "); " + self.message)
+            self._not_converged("no minimum: parameters run away (" + ", ".join(away) + ")",
+                                "small because the cost flattens out along them, not an "
+                                "optimum")
         if to_bound:
-            object.__setattr__(self, "converged", False)
-            object.__setattr__(self, "message", "no minimum inside the bounds: "
-                               + ", ".join(to_bound) + " (the optimum lies on the bound, "
-                               "which the method cannot reach: fix the parameter there, or "
-                               "bound it away); " + self.message)
+            self._not_converged("no minimum inside the bounds: " + ", ".join(to_bound)
+                                + " (the optimum lies on the bound, which the method cannot "
+                                "reach: fix the parameter there, or bound it away)",
+                                "the optimum is on the bound, not here")
+
+    def _not_converged(self, verdict, why):
+        """converged = False, and the message led by ``verdict``; an "optimal: remaining
+        Newton step …" the method's own test said becomes what it measured at the last
+        iterate, with ``why`` it is no optimum (the message never says both)."""
+        said = OPTIMAL_SAID.sub(lambda m: f"remaining Newton step {m.group(1)} CRB at the "
+                                f"last iterate: {why}", self.message)
+        object.__setattr__(self, "converged", False)
+        object.__setattr__(self, "message", verdict + ("; " + said if said else ""))
 
     def attach(self, model=None, dataset=None, cpu_seconds=math.nan, compile_seconds=math.nan,
                compiled=0):
@@ -223,9 +233,11 @@ class FitResult:
                                     index=pd.Index(t, name="time")))
         return out
 
-    def validate(self, data=None, lags=20):
+    def validate(self, data=None, lags=None):
         """Validation of the fitted model on each maneuver (default: the identification
-        data): the dict ``idbench validate`` writes as JSON (fit %, whiteness, …)."""
+        data): the dict ``idbench validate`` writes as JSON (fit %, whiteness, …). ``lags``
+        at most N − 2 of every record (an InputError otherwise); default 20, cut to N − 2 on
+        a shorter record."""
         from .validate import validation
         return validation(self.model, self.estimates, self._data(data), lags=lags)[0]
 

@@ -266,21 +266,43 @@ def validate_record(model, theta, man, lags=LAGS, system=None):
     return doc, series
 
 
-def validation(model, theta, dataset, lags=LAGS, files=None, source="parameters"):
-    """(JSON object, series per maneuver) of the validation on every maneuver."""
-    if isinstance(lags, bool) or int(lags) < 1:
-        raise InputError("option", "--lags", "must be an integer ≥ 1")
+def check_lags(model, dataset, lags, files=None):
+    """An InputError when ``lags`` exceeds N − 2 for an output of a maneuver (N its measured
+    samples; an output with fewer than 3 has no whiteness statistics at any L): named by its
+    file (``files``) or maneuver, with the limit — checked before anything is computed."""
+    for j, man in enumerate(dataset.maneuvers):
+        counts = np.asarray(man.mask).sum(axis=0)
+        tested = [(int(n), out) for n, out in zip(counts, model.outputs) if n >= 3]
+        if not tested:
+            continue
+        n, out = min(tested)
+        if lags > n - 2:
+            where = files[j] if files is not None else man.name
+            raise InputError(where, "--lags", f"{lags} is more than N − 2 = {n - 2} lags "
+                             f"(output {quote(out)} has N = {n} measured samples here)")
+
+
+def validation(model, theta, dataset, lags=None, files=None, source="parameters"):
+    """(JSON object, series per maneuver) of the validation on every maneuver. ``lags``:
+    L of every output, at most N − 2 of each (:func:`check_lags`); None: LAGS, cut to N − 2
+    on a shorter record (the JSON's ``lags`` is then the largest L used)."""
+    if lags is not None:
+        if isinstance(lags, bool) or int(lags) < 1:
+            raise InputError("option", "--lags", "must be an integer ≥ 1")
+        check_lags(model, dataset, int(lags), files)
     theta = np.asarray(theta, dtype=float)
     system = system_at(model, theta, source)
     entries, series = [], []
     for j, man in enumerate(dataset.maneuvers):
-        doc, ser = validate_record(model, theta, man, int(lags), system)
+        doc, ser = validate_record(model, theta, man, LAGS if lags is None else int(lags),
+                                   system)
         if files is not None:
             doc = {"file": str(files[j]), **doc}
         entries.append(doc)
         series.append(ser)
+    used = int(lags) if lags is not None else max((s["lags"] for s in series), default=0)
     out = {"parameters": {n: num(v) for n, v in zip(model.names, theta)},
-           "lags": int(lags), "band_level": 0.99, "whiteness_level": LEVEL,
+           "lags": used, "band_level": 0.99, "whiteness_level": LEVEL,
            "initial_state_method": METHOD_X0, "maneuvers": entries}
     return out, series
 

@@ -251,7 +251,7 @@ def test_writes_are_atomic_with_umask_permissions(capsys, work):
                       "--save-model", work / "fitted.toml"])
     finally:
         os.umask(old)
-    assert json.loads(target.read_text())["method"] == "smoothing-id"
+    assert json.loads(target.read_text())["method"] == "smoothing-ml"
     assert target.stat().st_ino != inode
     for p in (target, work / "fitted.toml"):
         assert stat.S_IMODE(p.stat().st_mode) == 0o640, oct(p.stat().st_mode)
@@ -552,6 +552,63 @@ def test_nan_in_model_files_is_refused(capsys, work, old, new, field):
         watch=[work / "o.json"], source=path)
 
 
+# a misspelled key or word: the message names it (the field is the key itself) and, when
+# one is near, the word that was meant (audit_user item 9)
+MISSPELLED = [
+    ('covariance = [[0.0]]', 'covariance = "difuse"', "initial_state.covariance",
+     "got 'difuse'; did you mean 'diffuse'?"),
+    ('covariance = [[0.0]]', 'covariance = "none"', "initial_state.covariance",
+     'must be "diffuse", { diag = [...] } or a 1x1 matrix'),
+    ("R = [[0.1]]", "r = [[0.1]]", "noise.r", "unknown key (known: Q, R); did you mean 'R'?"),
+    ("R = [[0.1]]", "R = [[0.1]]\nS = [[0.1]]", "noise.S", "unknown key (known: Q, R)"),
+    ("R = [[0.1]]", "R = { dig = [0.1] }", "noise.R.dig", "unknown key; did you mean 'diag'?"),
+    ('covariance = [[0.0]]', 'covariance = { diag = [1.0], scale = 2 }',
+     "initial_state.covariance.scale", "unknown key"),
+    ("mean = [0.0]", "maen = [0.0]", "initial_state.maen",
+     "unknown key (known: covariance, mean); did you mean 'mean'?"),
+    ("a = { initial = 0.7", "a = { intial = 0.7", "parameters.a.intial",
+     "unknown key (known: initial, lower, prior_mean, prior_std, true, upper); did you mean "
+     "'initial'?"),
+    ("a = { initial = 0.7", "a = { prior_sd = 1.0, initial = 0.7", "parameters.a.prior_sd",
+     "did you mean 'prior_std'?"),
+    ("a = { initial = 0.7, true = 0.9 }", "a = { true = 0.9 }", "parameters.a.initial",
+     "missing (the start value"),
+    ('Phi = [["a"]]', 'Phi = [["aa"]]', "matrices.Phi[0][0]",
+     "parameter 'aa' is not declared; did you mean 'a'?"),
+    ('H = [["h"]]', 'Hh = [["h"]]', "matrices.Hh", "did you mean 'H'?"),
+    ('name = "scalar-doublet"', 'nmae = "scalar-doublet"', "nmae",
+     "unknown key; did you mean 'name'?"),
+    ('states = ["x"]', 'states = ["x"]\ndelay = { uu = 1 }', "delay.uu",
+     "not an input of the model; did you mean 'u'?"),
+]
+
+
+@pytest.mark.parametrize("old, new, field, words", MISSPELLED,
+                         ids=[c[2] for c in MISSPELLED])
+def test_misspelled_keys_and_words_are_named(capsys, work, old, new, field, words):
+    text = MODEL.read_text()
+    assert old in text
+    path = work / "typo.toml"
+    path.write_text(text.replace(old, new, 1))
+    line = bad(capsys, ["identify", path, work / "d.csv", "--output", work / "o.json"], field,
+               watch=[work / "o.json"], source=path)
+    assert f"{path}: {field}: " in line and words in line, line
+    if "did you mean" not in words:
+        assert "did you mean" not in line, line
+
+
+@pytest.mark.parametrize("sep, what", [(";", "semicolons"), ("\t", "tabs")])
+def test_a_csv_file_not_separated_by_commas_is_said_so(capsys, work, sep, what):
+    """A file written with another separator: one column whose name holds them all; the
+    message says the file is not comma-separated (it was "z: column missing")."""
+    path = work / "semi.csv"
+    path.write_text(DATA.read_text().replace(",", sep))
+    line = bad(capsys, ["identify", work / "m.toml", path, "--output", work / "o.json"],
+               "header", watch=[work / "o.json"], source=path)
+    assert "header: not comma-separated: the header 'time" in line, line
+    assert f"one column with {what} in it" in line and "column missing" not in line, line
+
+
 def _with_cell(row, col, value):
     lines = DATA.read_text().splitlines()
     cells = lines[row].split(",")
@@ -600,7 +657,8 @@ def test_overflow_in_the_data_is_blamed_on_the_data_file(capsys, work):
     tiny = work / "tiny.toml"
     tiny.write_text(MODEL.read_text().replace("R = [[0.1]]", "R = [[1e-300]]"))
     d.write_text(_with_cell(5, 2, "1e90"))
-    line = bad(capsys, ["identify", tiny, d, "--output", work / "o.json"], "z",
+    line = bad(capsys, ["identify", tiny, d, "--method", "smoothing-id", "--output",
+                        work / "o.json"], "z",
                watch=[work / "o.json"], source=d)
     assert "overflows" in line and "parameters" not in line
     unstable = work / "unstable.toml"        # the model's fault stays the model's

@@ -1,5 +1,6 @@
 """Model evaluation: exact Jacobians (∂X/∂θ) of the discrete matrices, parameter fixing,
-and the BO-105 reconstruction against the paper's Table 4 (reference/bo105_modes.csv)."""
+and the BO-105 reconstruction against the paper's Table 4 (reference/bo105_modes.csv); the
+verdict FitResult adds for a cost with no minimum (its message never also says "optimal")."""
 import csv
 from pathlib import Path
 
@@ -77,3 +78,87 @@ def test_a_replaced_model_does_not_reuse_the_old_evaluation():
     other = replace(model, Q=np.array([[0.1]]))
     assert other.system(theta).Q[0, 0] == 0.1
     assert model.system(theta).Q[0, 0] == 0.01
+
+
+def _result(message, start, end, bounds=()):
+    from idbench.result import FitResult, Iteration
+    names = ("b", "c")
+    trace = tuple(Iteration(i, 1.0, np.array(t, float), np.zeros(2))
+                  for i, t in enumerate((start, end)))
+    return FitResult("m", names, np.array(end, float), np.ones(2), 1.0, True, 1, trace, {}, 1,
+                     message=message, bounds=bounds)
+
+
+def test_no_minimum_verdict_does_not_also_say_optimal():
+    """A run whose parameters run away, or that heads for a bound it cannot reach, is not
+    converged; the method's own "optimal: remaining Newton step …" becomes what it measured
+    at the last iterate (it read "no minimum: …; optimal: remaining Newton step 3.4e-04 CRB");
+    a "not optimal: …" stays as it is."""
+    said = "J unchanged in four significant digits; optimal: remaining Newton step 3.4e-04 CRB"
+    away = _result(said + "; no information on b: CRB null", [1.0, 0.5], [1e-6, 1e5])
+    assert not away.converged
+    assert away.message == (
+        "no minimum: parameters run away (b, c); J unchanged in four significant digits; "
+        "remaining Newton step 3.4e-04 CRB at the last iterate: small because the cost "
+        "flattens out along them, not an optimum; no information on b: CRB null")
+    bound = _result("optimal: remaining Newton step 2.0e-04 CRB", [1.0, 0.5], [1e-7, 0.5],
+                    bounds=(np.array([0.0, -np.inf]), np.array([np.inf, np.inf])))
+    assert not bound.converged and bound.message.startswith(
+        "no minimum inside the bounds: b → lower bound 0 (")
+    assert bound.message.endswith("; remaining Newton step 2.0e-04 CRB at the last iterate: "
+                                  "the optimum is on the bound, not here")
+    kept = _result("not optimal: remaining Newton step 29 CRB", [1.0, 0.5], [1e4, 0.5])
+    assert kept.message == "no minimum: parameters run away (b); not optimal: remaining " \
+        "Newton step 29 CRB"
+    assert _result("", [1.0, 0.5], [1e4, 0.5]).message == "no minimum: parameters run away (b)"
+    for res in (away, bound):
+        assert "; optimal" not in res.message and not res.message.startswith("optimal")
+
+
+GAINS = """time = "discrete"
+states = ["x"]
+inputs = ["u"]
+outputs = ["z"]
+noises = ["w"]
+
+[matrices]
+Phi = [[0.8]]
+Gamma_u = [["b"]]
+Gamma_w = [[1.0]]
+H = [["c"]]
+
+[noise]
+Q = [[0.01]]
+R = [[0.1]]
+
+[parameters]
+b = { initial = 1.0 }
+c = { initial = 0.5 }
+"""
+
+
+def test_run_away_message_through_the_command_line(tmp_path, capsys):
+    """Input gain and output gain free together with a diffuse x_0: J* → 0 as b → 0, c → ∞
+    (the small remaining Newton step at the end is the flat cost, not an optimum)."""
+    import json
+
+    from idbench.cli import main
+    from idbench.simulate import simulate_outputs
+    model = model_from_dict(__import__("tomllib").loads(GAINS))
+    u = np.sign(np.sin(np.arange(60) / 4.0))[:, None]
+    z = simulate_outputs(model.system(np.array([1.0, 0.5])), u, np.zeros(1),
+                         np.random.default_rng(1))
+    (tmp_path / "m.toml").write_text(GAINS)
+    (tmp_path / "d.csv").write_text("time,u,z\n" + "".join(
+        f"{k},{float(u[k, 0])!r},{float(z[k, 0])!r}\n" for k in range(60)))
+    code = main(["identify", str(tmp_path / "m.toml"), str(tmp_path / "d.csv"), "--method",
+                 "smoothing-id", "--option", "max_iter=300"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    doc = json.loads(out)
+    assert not doc["converged"]
+    msg = doc["message"]
+    assert msg.startswith("no minimum: parameters run away (b, c); "), msg
+    assert "CRB at the last iterate: small because the cost flattens out along them, " \
+        "not an optimum" in msg, msg
+    assert "; optimal" not in msg, msg

@@ -270,3 +270,50 @@ def test_example_end_to_end(capsys, tmp_path):
     assert (ex / "validation" / "val_sweep.png").stat().st_size > 10000
     for name in ("val_sweep.png", "validation.json", "val_sweep_signals.csv"):
         assert (EXAMPLE / "validation" / name).is_file(), name
+
+
+def test_lags_above_n_minus_2_is_an_input_error(capsys, tmp_path):
+    """--lags at most N − 2 (docs/cli.md): more, for any file, is an input error naming the
+    file and the limit, before anything is written — it was accepted, the JSON said
+    "lags": 400 and Ljung–Box used 298. The doublet has 31 rows, z measured in 30."""
+    scalar = ROOT / "examples" / "scalar"
+    short = scalar / "doublet.csv"
+    fit = tmp_path / "fit.json"
+    fit.write_text('{"parameters": {"a": {"estimate": 0.9}, "h": {"estimate": 0.5}}}')
+    rows = short.read_text().splitlines()[1:]
+    long = tmp_path / "long.csv"                 # 124 rows: the doublet four times
+    long.write_text("time,u,z\n" + "".join(
+        f"{31 * k + i},{r.split(',', 1)[1]}\n" for k in range(4) for i, r in enumerate(rows)))
+    line = _bad(capsys, tmp_path, ["validate", scalar / "model.toml", fit, short,
+                                   "--lags", "29"], "--lags")
+    assert line == (f"idbench: error: {short}: --lags: 29 is more than N − 2 = 28 lags "
+                    "(output 'z' has N = 30 measured samples here)")
+    line = _bad(capsys, tmp_path, ["validate", scalar / "model.toml", fit, long, short,
+                                   "--lags", "29"], "--lags")
+    assert f"{short}: --lags: 29" in line                      # the short file is named
+    for files in ([short], [long, short]):
+        code, out, err = run(capsys, "validate", scalar / "model.toml", fit, *files,
+                             "--lags", "28")
+        assert code == 0, err
+        doc = json.loads(out)
+        assert doc["lags"] == 28
+        assert [m["outputs"]["z"]["ljung_box"]["lags"] for m in doc["maneuvers"]] == \
+            [28] * len(files)
+
+
+def test_default_lags_are_cut_on_a_short_record_by_the_api():
+    """FitResult.validate() and compare's validation (lags not given): 20, or N − 2 on a
+    shorter record, and the JSON's lags says what was used; lags given: the CLI's rule."""
+    from idbench.data import Dataset, make_maneuver
+    from idbench.errors import InputError
+    from idbench.validate import validation
+    model = idbench.load_model(ROOT / "examples" / "scalar" / "model.toml")
+    theta = np.array([0.9, 0.5])
+    u = np.sign(np.sin(np.arange(15) / 3.0))[:, None]
+    z = simulate_outputs(model.system(theta), u, np.zeros(1), np.random.default_rng(0))
+    data = Dataset.of([make_maneuver(u, z, "short")])
+    doc, _ = validation(model, theta, data)
+    assert doc["lags"] == 13
+    assert doc["maneuvers"][0]["outputs"]["z"]["ljung_box"]["lags"] == 13
+    with pytest.raises(InputError, match=r"short: --lags: 20 is more than N − 2 = 13"):
+        validation(model, theta, data, lags=20)
