@@ -41,12 +41,35 @@ OPTIMAL_STEP = 1e-3     # optimal: the remaining Newton step is below 1e-3 CRB i
 OPTIMAL_TOL = 1e-12     # stop=optimal: relative change of J where the quasi-Newton iterations end
 POLISH_ROUNDS = 3       # quasi-Newton restarts from the exact Hessian while not yet optimal
 NO_INFORMATION = 1e-12  # a curvature row below this × the largest diagonal: no information
+NULL_DIRECTION = 1e-10  # an eigenvalue of the unit-diagonal curvature below this × the largest:
+                        # a direction the data do not inform (parameters identifiable only
+                        # together); BO-105's smallest ratio is 6e-4, the scalar example's 0.13
+NULL_SHARE = 0.1        # a parameter in such a direction: its component above this
+
+
+def _nonzero_rows(C):
+    """Rows of the curvature C that are not (numerically) zero."""
+    scale = max(float(np.max(np.abs(np.diag(C)), initial=0.0)), 1e-300)
+    return np.max(np.abs(C), axis=1, initial=0.0) > NO_INFORMATION * scale
 
 
 def informed(C):
-    """Parameters the curvature C informs: a row of C not (numerically) zero."""
-    scale = max(float(np.max(np.abs(np.diag(C)), initial=0.0)), 1e-300)
-    return np.max(np.abs(C), axis=1, initial=0.0) > NO_INFORMATION * scale
+    """Parameters the curvature C informs: a row of C not (numerically) zero, and no share
+    above NULL_SHARE in a direction C does not inform — an eigenvector v of the unit-diagonal
+    D^-½ C D^-½ (D = diag C) whose eigenvalue is below NULL_DIRECTION × the largest in
+    magnitude (such as the pair h, g when only their product enters the model: the data
+    inform h·g, neither alone, and any CRB of h or g would be a number of rounding errors)."""
+    ok = _nonzero_rows(C)
+    idx = np.flatnonzero(ok)
+    d = np.diag(C)[idx]
+    if idx.size < 2 or not np.all(d > 0) or not np.all(np.isfinite(C)):
+        return ok
+    S = C[np.ix_(idx, idx)] / np.sqrt(np.outer(d, d))
+    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    null = np.abs(w) < NULL_DIRECTION * np.max(np.abs(w))
+    if null.any():
+        ok[idx[np.any(np.abs(V[:, null]) > NULL_SHARE, axis=1)]] = False
+    return ok
 
 
 def optimality(C, g, held=None):
@@ -100,8 +123,13 @@ def verdict(C, g, names, label, held=None):
     crb, opt, pd = optimality(C, g, held)
     if not pd:
         return crb, opt, False, f"{label} not positive definite at the answer: not a minimum"
-    none = [n for n, i in zip(names, informed(C)) if not i]
+    ok, rows = informed(C), _nonzero_rows(C)
+    none = [n for n, i, r in zip(names, ok, rows) if not i and not r]
+    combo = [n for n, i, r in zip(names, ok, rows) if not i and r]
     note = ("; no information on " + ", ".join(none) + ": CRB null") if none else ""
+    if combo:
+        note += ("; no information on " + ", ".join(combo) + " alone (the data inform only a "
+                 "combination of them): CRB null")
     if opt <= OPTIMAL_STEP:
         return crb, opt, True, f"optimal: remaining Newton step {opt:.1e} CRB{note}"
     return crb, opt, False, f"not optimal: remaining Newton step {opt:.2g} CRB{note}"

@@ -2,6 +2,7 @@
 J(θ) = ½(θ − θ*)ᵀA(θ − θ*), minimum θ*, Hessian A, CRB sqrt(diag A⁻¹)."""
 from collections import Counter
 from types import SimpleNamespace
+from pathlib import Path
 
 import numpy as np
 
@@ -54,3 +55,26 @@ def test_without_final_steps_the_judge_still_says_not_optimal():
     assert not run.converged
     assert "not optimal" in run.message
     assert run.optimality > 1.0
+
+
+def test_parameters_identifiable_only_together_get_a_null_crb(tmp_path, capsys):
+    """H = h·g: the data inform the product, neither factor (the likelihood is constant
+    along h·g = const). The information (eq. 14) is singular there in exact arithmetic;
+    its CRBs for h and g would be rounding errors: null, named in the message, while a
+    keeps its CRB and the fit its verdict (driver.informed, NULL_DIRECTION)."""
+    import json
+
+    from idbench.cli import main
+    root = Path(__file__).resolve().parents[1] / "examples" / "scalar"
+    text = (root / "model.toml").read_text().replace('H = [["h"]]', 'H = [["h*g"]]')
+    text = text.replace("h = { initial = 0.3, true = 0.5 }", "h = { initial = 0.5 }\n"
+                        "g = { initial = 0.6 }")
+    model = tmp_path / "hg.toml"
+    model.write_text(text)
+    for method in ("smoothing-ml", "filter-error-ml"):
+        assert main(["identify", str(model), str(root / "doublet.csv"), "--method",
+                     method]) == 0
+        doc = json.loads(capsys.readouterr().out)
+        crb = {k: v["crb"] for k, v in doc["parameters"].items()}
+        assert crb["h"] is None and crb["g"] is None and crb["a"] > 0, (method, crb)
+        assert "no information on h, g alone" in doc["message"] and doc["converged"]
