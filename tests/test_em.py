@@ -69,8 +69,10 @@ def tall_case(N=40, seed=2):
 
 def reference(model, data, truth):
     """smoothing-ml started at the truth (from EM's start its quasi-Newton search can run a
-    variance towards 0: seen on FREE, seed 4, and on DIAG at N = 1000)."""
-    return fit("smoothing-ml", model.with_initial(truth), data)
+    variance towards 0: seen on FREE, seed 4, and on DIAG at N = 1000), with crb=hessian:
+    its default CRB is the eq. 14 (expected) information since ce5e17f, 3 % from EM's
+    observed information on q; the Hessian is the same curvature as EM's."""
+    return fit("smoothing-ml", model.with_initial(truth), data, crb="hessian")
 
 
 def assert_same_optimum(em, ml, crb_units=1e-3):

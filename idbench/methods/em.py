@@ -11,8 +11,11 @@ idbench.smoother.smooth, covariances from the RTS pass idbench.kernels.rts_covar
 keeps its own loop of ECM steps (Meng & Rubin 1993, :meth:`EMObjective.ecm_step`): θ of Φ,
 Γu, H, D by θ_new = M⁻¹b at the old Q, R (:func:`m_step`), then Q, R in closed form given
 θ_new; stop by the rule of docs/methods.md §2 guarded by :func:`remaining_decrease` (EM
-converges linearly); CRB from the observed information, central differences of the exact
-gradient (2p E-steps); the result by idbench.driver.build_result.
+converges linearly) — with stop=optimal and tol unset at a relative change of J of
+idbench.driver.OPTIMAL_TOL (1e-12), as the quasi-Newton driver, then the optimality test
+(no restart: more EM steps are the only remedy, max_iter); CRB from the observed
+information, central differences of the exact gradient (2p E-steps); the result by
+idbench.driver.build_result.
 
 Passes (measured): ``filter``, ``smoother``, ``covariance`` += 1 per maneuver per evaluation
 (3 per maneuver per gradient); the CRB's E-steps count as ``smoother_hessian`` and
@@ -24,11 +27,11 @@ import math
 
 import numpy as np
 
-from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
-                            build_result, judge, stop_message)
+from idbench.driver import (NUMERICAL_FAILURES, OPTIMAL_TOL, Objective, ObjectiveError, Point,
+                            Run, build_result, judge, stop_message)
 from idbench.em_steps import (Moments, add_block, block_step, covariance_gradient, m_step,
-                              noise_model, process_weight, remaining_decrease,
-                              second_moment, smoothed_covariances)
+                              noise_model, not_converged_wording, process_weight,
+                              remaining_decrease, second_moment, smoothed_covariances)
 from idbench.errors import InputError
 from idbench.expr import affine_form
 from idbench.linalg import sym
@@ -231,6 +234,8 @@ class ExpectationMaximization(Method):
         """EM's own loop on the objective (module docstring); the result by build_result."""
         from idbench.smoother import smooth
         obj, passes, tol = self.objective(problem, options), problem.passes, options["tol"]
+        if tol is None and options["stop"] == "optimal":
+            tol = OPTIMAL_TOL      # as the quasi-Newton driver: 1e-12, then the optimality test
         (lo, hi), max_iter = problem.bounds(), options["max_iter"]
         x, before = obj.start(), sum(passes.values())
         try:
@@ -242,7 +247,10 @@ class ExpectationMaximization(Method):
                                                sum(passes.values()) - before))
         gradient_passes = sum(passes.values()) - before
         trace = [Iteration(0, point.cost, point.x.copy(), point.gradient)]
-        converged, message, it, last = False, f"reached max_iter = {max_iter}", 0, math.nan
+        converged, it, last = False, 0, math.nan
+        message = (f"reached max_iter = {max_iter} before the relative change of J fell below "
+                   f"tol = {tol:g} (EM converges linearly: raise max_iter)" if tol is not None
+                   else f"reached max_iter = {max_iter}")
         while it < max_iter:
             try:
                 new = obj.evaluate(obj.ecm_step(point, lo, hi))
@@ -262,6 +270,7 @@ class ExpectationMaximization(Method):
         converged, message, crb, opt = judge(converged, message,
                                              obj.observed_information(point.x), point.gradient,
                                              obj.names, "observed information", options["stop"])
+        message = not_converged_wording(converged, message)
         s = problem.model.system(point.x)
         point.data["x0"] = tuple(smooth(s, man, problem.x0bar, problem.P0inv,
                                         x0_known=problem.x0_known).x[0]
