@@ -18,6 +18,7 @@ from scipy.optimize import minimize
 
 from idbench.api import load_data, load_model
 from idbench.method import get_method
+from idbench.model import model_from_dict
 from idbench.problem import Problem
 from oracles import dense_loglik
 
@@ -64,3 +65,34 @@ def test_em_out_of_iterations_says_max_iter_not_optimal():
     assert not res.converged and res.iterations == 50
     assert "max_iter = 50" in res.message and "; optimal:" not in res.message, res.message
     assert "near the optimum, but not converged" in res.message, res.message
+
+
+# -- output-error: the process noise it leaves out ---------------------------------------------
+
+def test_output_error_warns_of_the_process_noise_it_does_not_model():
+    """Q = 0.01 mapped into the state by Gamma_w: the message warns (CRBs assume white
+    residuals) and names the methods that model it; estimates and CRBs are those of the
+    same model without process noise (no noises, or Gamma_w = 0), which gets no warning."""
+    _, data = scalar_example()
+    noisy = fit("output-error", model_from_dict(scalar_doc()), data)
+    assert "process noise" in noisy.message and "filter-error-ml" in noisy.message, \
+        noisy.message
+    assert "white residuals" in noisy.message
+    for change in ({"noises": [], "noise": {"R": [[0.1]]},
+                    "matrices": {"Phi": [["a"]], "Gamma_u": [[1.0]], "H": [["h"]]}},
+                   {"matrices": {"Phi": [["a"]], "Gamma_u": [[1.0]], "Gamma_w": [[0.0]],
+                                 "H": [["h"]]}}):
+        quiet = fit("output-error", model_from_dict({**scalar_doc(), **change}), data)
+        assert "process noise" not in quiet.message, quiet.message
+        np.testing.assert_array_equal(quiet.estimates, noisy.estimates)
+        np.testing.assert_array_equal(quiet.crb, noisy.crb)
+
+
+def scalar_doc():
+    """examples/scalar/model.toml as a dict."""
+    return {"time": "discrete", "dt": 1.0, "states": ["x"], "inputs": ["u"], "outputs": ["z"],
+            "noises": ["w"],
+            "matrices": {"Phi": [["a"]], "Gamma_u": [[1.0]], "Gamma_w": [[1.0]], "H": [["h"]]},
+            "noise": {"Q": [[0.01]], "R": [[0.1]]},
+            "initial_state": {"mean": [0.0], "covariance": [[0.0]]},
+            "parameters": {"a": {"initial": 0.7}, "h": {"initial": 0.3}}}

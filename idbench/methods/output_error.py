@@ -32,7 +32,11 @@ sensitivities run on that maneuver only); a proper P_0 adds ½(x_0−x̄_0)ᵀP_
 (as filter-error-ml does); ``initial_states`` reports them. Otherwise x_0 = x̄_0.
 
 Parameters that enter only Γw (B_w) have no effect on the simulated output, and parameters
-in Q or R cannot be estimated without process noise: InputError.
+in Q or R cannot be estimated without process noise: InputError. A model that declares
+process noise (Γw Q Γwᵀ ≠ 0 at the start values) is fitted all the same, its noise dropped,
+and the message ends with a warning: the CRBs assume white residuals, which the process
+noise makes colored (CRBs several times too small; filter-error-ml or smoothing-ml model
+it).
 
 Pass counting: ``simulation`` += 1 per maneuver per simulation (the cost-only trial points
 of the step halving, and once more inside every gradient sweep), ``sensitivity`` += (number
@@ -92,6 +96,13 @@ class OutputErrorObjective(Objective):
                                      for s in model.states)
         self.x0_prior = (problem.P0inv if self.est and problem.P0inv is not None
                          and not problem.x0_known else None)
+        sys0 = model.system(model.theta0)
+        self.noise_note = ("" if not np.any(sys0.Gamma_w @ sys0.Q @ sys0.Gamma_w.T) else
+                           "; warning: the model's process noise (Gamma_w Q Gamma_wᵀ ≠ 0) is "
+                           "not modeled by output-error, and its CRBs assume white residuals "
+                           "(too small when that noise matters): filter-error-ml or "
+                           "smoothing-ml model it")
+        self.note = self.noise_note
         used = set().union(*(ex.names for key, mat in model.matrices.items()
                              if key not in ("Gamma_w", "B_w") for _, _, ex in mat.entries))
         unused = [name for name in model.names if name not in used]
@@ -210,7 +221,7 @@ class OutputErrorObjective(Objective):
         if s is None:
             return point.curvature
         self.note = (f"; CRB with the residual covariance estimated: R̂ = {s:.3g}·R (the "
-                     "model's R sets the relative output weights)")
+                     "model's R sets the relative output weights)" + self.noise_note)
         return (point.curvature - M_prior) / s + M_prior
 
     def final_gradient(self, point):
