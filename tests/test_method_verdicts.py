@@ -14,12 +14,15 @@ References are independent of the method under test: the dense Gaussian likeliho
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy.optimize import minimize
 
 from idbench.api import load_data, load_model
+from idbench.data import Dataset, make_maneuver
 from idbench.method import get_method
 from idbench.model import model_from_dict
 from idbench.problem import Problem
+from idbench.simulate import simulate_outputs
 from oracles import dense_loglik
 
 SCALAR = Path(__file__).resolve().parent.parent / "examples" / "scalar"
@@ -96,3 +99,67 @@ def scalar_doc():
             "noise": {"Q": [[0.01]], "R": [[0.1]]},
             "initial_state": {"mean": [0.0], "covariance": [[0.0]]},
             "parameters": {"a": {"initial": 0.7}, "h": {"initial": 0.3}}}
+
+
+# -- statsmodels-ml: the verdict at the exact optimum ------------------------------------------
+
+def short_period(noise):
+    """The user audit's continuous short period (50 Hz, R ≈ 1e-5: |ln L| ≈ 2000 per 100
+    samples, where statsmodels' nested forward differences lose the small curvatures),
+    optionally with R's diagonal as parameters."""
+    doc = {"time": "continuous", "dt": 0.02, "states": ["alpha", "q"], "inputs": ["de"],
+           "outputs": ["am", "qm"], "noises": ["gust"],
+           "matrices": {"A": [["Za", 1.0], ["Ma", "Mq"]], "B": [["Zde"], ["Mde"]],
+                        "B_w": [[1.0], [0.0]], "H": [[1.0, 0.0], [0.0, 1.0]]},
+           "noise": {"Q": [[0.01]], "R": {"diag": [9e-6, 2.5e-5]}},
+           "initial_state": {"mean": [0.0, 0.0], "covariance": {"diag": [1e-4, 1e-4]}},
+           "parameters": {"Za": {"initial": -0.8, "true": -1.2},
+                          "Ma": {"initial": -3.0, "true": -4.5},
+                          "Mq": {"initial": -1.0, "true": -1.5},
+                          "Zde": {"initial": -0.05, "true": -0.1},
+                          "Mde": {"initial": -5.0, "true": -8.0}}}
+    if noise:
+        doc["noise"]["R"] = {"diag": ["ra", "rq"]}
+        doc["parameters"].update(ra={"initial": 2e-5, "true": 9e-6, "lower": 0.0},
+                                 rq={"initial": 5e-5, "true": 2.5e-5, "lower": 0.0})
+    return model_from_dict(doc)
+
+
+@pytest.mark.parametrize("N, maneuvers, noise", [(400, 1, False), (200, 2, True)],
+                         ids=["one-maneuver", "two-maneuvers-noise"])
+def test_statsmodels_ml_at_the_exact_optimum_is_converged_with_its_hessian_crb(
+        N, maneuvers, noise):
+    """Started at smoothing-ml's optimum: converged, optimal, the same θ̂, and CRBs equal to
+    smoothing-ml's Hessian's within 0.2 % (statsmodels' numerical Hessian: 'not positive
+    definite … not a minimum' on one maneuver; Zde 0.90, ra 0.87 of it on two)."""
+    pytest.importorskip("statsmodels")
+    model = short_period(noise)
+    rng = np.random.default_rng(1)
+    mans = []
+    for _ in range(maneuvers):
+        u = np.zeros((N, 1))
+        u[20:45], u[45:70] = 0.05, -0.05
+        z = simulate_outputs(model.system(model.theta_true), u, np.zeros(2), rng)
+        z[100:130, 0] = np.nan
+        mans.append(make_maneuver(u, z))
+    data = Dataset.of(mans)
+    ref = fit("smoothing-ml", model, data, crb="hessian")
+    assert ref.converged, ref.message
+    res = fit("statsmodels-ml", model.with_initial(ref.estimates), data)
+    assert res.converged and res.optimality <= 1e-3, res.message
+    assert "not a minimum" not in res.message
+    assert np.all(np.abs(res.estimates - ref.estimates) / ref.crb < 1e-3)
+    np.testing.assert_allclose(res.crb, ref.crb, rtol=2e-3)
+    assert "central differences of statsmodels' log-likelihood" in res.crb_method
+
+
+def test_statsmodels_ml_out_of_iterations_does_not_read_optimal():
+    """max_iter = 0 from the example's optimum: L-BFGS-B stops at once (not converged); the
+    answer passes the optimality test, and the message says so without 'optimal:'."""
+    pytest.importorskip("statsmodels")
+    model, data = scalar_example()
+    best = fit("statsmodels-ml", model, data)
+    assert best.converged, best.message
+    res = fit("statsmodels-ml", model.with_initial(best.estimates), data, max_iter=0)
+    assert not res.converged
+    assert "; optimal:" not in res.message and "max_iter = 0" in res.message, res.message

@@ -12,9 +12,23 @@ initialization (a diffuse P_0: statsmodels' exact diffuse one).
 Objective (:class:`StatsmodelsObjective`): J(θ) = ½(θ−θ_0)ᵀΘ⁻¹(θ−θ_0) + Σ_j α_j(−ln L_j(θ)
 − ½M_j ln 2π) (M_j scalar measurements: filter-error-ml's scale), ∇J by statsmodels' score
 (forward differences). Fit: ``MLEModel.fit`` (L-BFGS-B) for one maneuver of weight 1
-without prior, else scipy's L-BFGS-B on J. CRB from statsmodels' covariance (``crb=hessian``:
-numerical Hessian; ``opg``), the maneuvers' information summed. Passes: ``filter`` += 1 per
-loglike call; one cost and gradient: p + 2 per maneuver (measured).
+without prior, else scipy's L-BFGS-B on J.
+
+The answer is judged, and by default (``crb=hessian``) its CRB computed, with the gradient
+and Hessian of the same J by central differences of statsmodels' log-likelihood, each
+parameter's step STEP times its own curvature scale 1/sqrt(∂²J/∂θ_i²) (:func:`differences`,
+the scale found by :func:`curvature_scales`). Not statsmodels' numerical Hessian
+(cov_type='approx' with real steps): it differentiates a forward-difference score whose
+rounding error (ε·|ln L| over a step of 1.5e-8·max(|θ_i|, 0.1)) it divides by its own step
+of 6e-6·max(|θ_i|, 0.1) — on a 650-sample record |ln L| ≈ 6000, that noise (≈ 10² in the
+Hessian's entries) exceeds the curvature of a poorly determined parameter (≈ 25 for a CRB
+of 0.2): its CRBs were off by a factor up to 2 and its Hessian at the exact optimum not
+positive definite. Its complex step is unavailable (θ → Φ, Γu, … is real here) and its
+Harvey information (cov_type='oim') fails on missing measurements. ``crb=opg``: the CRB
+from statsmodels' outer product of gradients, the maneuvers' information summed (the
+verdict still from the Hessian). Passes: ``filter`` += 1 per loglike call; one cost and
+gradient: p + 2 per maneuver (measured); the verdict 1 + 2p(p + 1) + 2·(2 to 8)p cost
+evaluations, counted as ``filter_hessian``.
 """
 from __future__ import annotations
 
@@ -26,13 +40,66 @@ import warnings
 import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
-                            build_result, judge)
+                            build_result, covariance, hessian_passes, judge)
+from idbench.em_steps import not_converged_wording
 from idbench.errors import EvaluationError, InputError
 from idbench.method import Method, Option
 from idbench.result import Iteration
 
 LN2PI = math.log(2.0 * math.pi)
 FAILURES = (InputError, ObjectiveError) + NUMERICAL_FAILURES
+STEP = 5e-3           # central-difference step in units of each parameter's curvature scale
+SCALE_ROUNDS = 6      # at most this many trial steps per parameter to find that scale
+HESSIAN_LABEL = ("Hessian by central differences of statsmodels' log-likelihood (steps "
+                 f"{STEP:g} of each parameter's curvature scale)")
+
+
+def curvature_scales(cost, theta, f0):
+    """Per parameter the scale 1/sqrt(c_i) of J along it, c_i = ∂²J/∂θ_i² by a central
+    second difference: first with the step 1e-4·|θ_i| (1e-4 at 0), then with STEP times the
+    scale just found, until the step settles within a factor 3; a curvature ≤ 0 (rounding,
+    or no information) retries 100× wider. Returns the steps h_i = STEP·scale_i (the last
+    step tried where no positive curvature was found; 0 where J does not change at all)."""
+    h = 1e-4 * np.where(theta != 0.0, np.abs(theta), 1.0)
+    for i in range(theta.size):
+        for _ in range(SCALE_ROUNDS):
+            e = np.zeros(theta.size)
+            e[i] = h[i]
+            fp, fm = cost(theta + e), cost(theta - e)
+            c = (fp - 2.0 * f0 + fm) / h[i] ** 2
+            if fp == f0 == fm:           # the parameter has no effect: no step at all
+                h[i] = 0.0
+                break
+            if not c > 0.0:
+                h[i] *= 100.0
+                continue
+            new = STEP / math.sqrt(c)
+            settled = h[i] / 3.0 <= new <= 3.0 * h[i]
+            h[i] = new
+            if settled:
+                break
+    return h
+
+
+def differences(cost, theta):
+    """(∇J, ∇²J) at θ by central differences of ``cost`` with the steps of
+    :func:`curvature_scales` (a parameter without effect: zero row and column)."""
+    theta = np.asarray(theta, dtype=float)
+    p, f0 = theta.size, cost(theta)
+    h = curvature_scales(cost, theta, f0)
+    E = np.diag(h)
+    fp = np.array([cost(theta + E[i]) if h[i] else f0 for i in range(p)])
+    fm = np.array([cost(theta - E[i]) if h[i] else f0 for i in range(p)])
+    safe = np.where(h > 0.0, h, 1.0)
+    g = np.where(h > 0.0, (fp - fm) / (2.0 * safe), 0.0)
+    H = np.diag(np.where(h > 0.0, (fp - 2.0 * f0 + fm) / safe ** 2, 0.0))
+    for i in range(p):
+        for j in range(i if h[i] else 0):
+            if h[j]:
+                H[i, j] = H[j, i] = ((cost(theta + E[i] + E[j]) - cost(theta + E[i] - E[j])
+                                      - cost(theta - E[i] + E[j]) + cost(theta - E[i] - E[j]))
+                                     / (4.0 * h[i] * h[j]))
+    return g, H
 
 
 def _counted(method, rejected=None):
@@ -175,8 +242,10 @@ class StatsmodelsML(Method):
                "finite differences, L-BFGS-B)")
     requires = ("statsmodels",)
     options = {
-        "crb": Option(str, "hessian", "CRB from statsmodels' numerical Hessian (cov_type="
-                      "'approx') or from the outer product of gradients (cov_type='opg')",
+        "crb": Option(str, "hessian", "CRB from the Hessian by central differences of "
+                      "statsmodels' log-likelihood (steps scaled to each parameter's "
+                      "curvature) or from statsmodels' outer product of gradients "
+                      "(cov_type='opg'); either way the Hessian judges the answer",
                       ("hessian", "opg")),
     }
     models = staticmethod(models)
@@ -189,11 +258,11 @@ class StatsmodelsML(Method):
         obj = self.objective(problem, options)
         p, mods, passes = obj.p, obj.mods, problem.passes
         theta0 = np.array(problem.model.theta0, dtype=float)
-        cov_type = "approx" if options["crb"] == "hessian" else "opg"
+        opg = options["crb"] == "opg"
+        cov_type = "opg" if opg else "none"      # statsmodels' own covariance only for opg
         cov_kwds = {"approx_complex_step": False, "approx_centered": True}
         factr = 1e3 if options["tol"] is None else max(options["tol"] / 2.2e-16, 1.0)
-        crb_method = ("statsmodels' " + ("numerical Hessian (approx)" if cov_type == "approx"
-                                         else "OPG") + " covariance")
+        crb_method = "statsmodels' OPG covariance" if opg else HESSIAN_LABEL
         trace, before, gradient_passes = [], sum(passes.values()), None
 
         def record(theta, grad=None):
@@ -213,11 +282,13 @@ class StatsmodelsML(Method):
                                       cov_kwds=cov_kwds, bounds=_bounds(problem),
                                       factr=factr, pgtol=1e-10)
                     theta, ret = np.asarray(res.params, dtype=float), res.mle_retvals or {}
-                    cov = np.asarray(res.cov_params(), dtype=float)
+                    cov = np.asarray(res.cov_params(), dtype=float) if opg else None
                     converged = bool(ret.get("converged", False))
                     iterations = int(ret.get("iterations", len(trace) - 1))
-                    message = ("statsmodels MLEModel.fit (lbfgs): "
-                               + ("converged" if converged else "not converged"))
+                    message = ("statsmodels MLEModel.fit (lbfgs): " + (
+                        "converged" if converged else "not converged" + (
+                            f" (reached max_iter = {options['max_iter']})"
+                            if ret.get("warnflag") == 1 else "")))
                 else:
                     from scipy.optimize import minimize
                     out = minimize(obj.cost, theta0, jac=obj.gradient, method="L-BFGS-B",
@@ -225,7 +296,8 @@ class StatsmodelsML(Method):
                                    options={"maxiter": options["max_iter"],
                                             "ftol": factr * 2.2e-16, "gtol": 1e-10})
                     theta, converged = np.asarray(out.x, dtype=float), bool(out.success)
-                    iterations, cov = int(out.nit), obj.joint_covariance(theta, cov_type, cov_kwds)
+                    iterations = int(out.nit)
+                    cov = obj.joint_covariance(theta, cov_type, cov_kwds) if opg else None
                     message = (f"L-BFGS-B on Σ α_j(−ln L_j) of {len(mods)} statsmodels "
                                f"models: {out.message}")
         except FAILURES as exc:
@@ -235,16 +307,26 @@ class StatsmodelsML(Method):
                                                trace, f"statsmodels failed: {exc}",
                                                gradient_passes or sum(passes.values()) - before,
                                                np.full(p, math.inf), crb_method))
-        with quiet():
-            g_end, J_end = obj.gradient(theta), obj.cost(theta)
+        with quiet(), hessian_passes(problem):      # the verdict: module docstring
+            g_end, H = differences(obj.cost, theta)
+        J_end = trace[-1].cost if np.array_equal(trace[-1].theta, theta) else obj.cost(theta)
         if np.array_equal(trace[-1].theta, theta):      # the answer replaces its own entry
             trace.pop()
         trace.append(Iteration(len(trace), J_end, theta.copy(), g_end))
-        info = (np.linalg.pinv(cov) if cov.ndim == 2 and np.all(np.isfinite(cov))
-                else np.full((p, p), np.nan))       # the information statsmodels' CRB inverts
-        converged, message, crb, opt = judge(converged, message, info, g_end, obj.names,
-                                             "information", options["stop"])
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g_end))):
+            message += ("; the likelihood is not finite within the difference steps around "
+                        "the answer: optimality and CRB unknown")
+            H = np.full((p, p), np.nan)
+        converged, message, crb, opt = judge(converged, message, H, g_end, obj.names,
+                                             "central-difference Hessian of statsmodels' "
+                                             "log-likelihood", options["stop"])
+        message = not_converged_wording(converged, message)
+        covariance_ = covariance(H)
+        if opg:         # the CRB from statsmodels' OPG, where the Hessian sees information
+            ok = np.isfinite(crb) & np.all(np.isfinite(cov))
+            crb = np.where(ok, np.sqrt(np.clip(np.diag(cov), 0.0, None)), np.inf)
+            covariance_ = cov if ok.all() else None
         message += f"; CRB from {crb_method}"
         return build_result(self, obj, Run(Point(theta, float(J_end), g_end), theta, converged,
                                            iterations, trace, message, gradient_passes, crb,
-                                           crb_method, opt))
+                                           crb_method, opt, covariance_))
