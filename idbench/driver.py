@@ -144,6 +144,8 @@ def judge(converged, message, C, g, names, label, stop, held=None):
     crb, opt, optimal, said = verdict(C, g, names, label, held)
     if stop == "optimal" and converged and optimal:
         return True, said, crb, opt
+    if optimal and not converged:   # "optimal: …" beside converged = false would contradict it
+        said = said.replace("optimal: ", "near the optimum, but not converged: ", 1)
     return converged and optimal, message + "; " + said, crb, opt
 
 

@@ -277,14 +277,3 @@ def remaining_decrease(previous, last):
         return 0.0
     rho = last / previous if math.isfinite(previous) and previous > 0.0 else math.inf
     return last * rho / (1.0 - rho) if rho < 1.0 else math.inf
-
-
-def not_converged_wording(converged, message):
-    """The verdict of a run that is not converged (it ended at max_iter, say) but whose answer
-    passes the first-order test: "optimal: …" would contradict converged = false, so the
-    message says "near the optimum, but not converged: …" (EM's and statsmodels-ml's own
-    loops; idbench.driver.judge words it so for neither)."""
-    if converged:
-        return message
-    return message.replace("; optimal: remaining Newton step",
-                           "; near the optimum, but not converged: remaining Newton step", 1)

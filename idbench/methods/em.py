@@ -30,7 +30,7 @@ import numpy as np
 from idbench.driver import (NUMERICAL_FAILURES, OPTIMAL_TOL, Objective, ObjectiveError, Point,
                             Run, build_result, judge, stop_message)
 from idbench.em_steps import (Moments, add_block, block_step, covariance_gradient, m_step,
-                              noise_model, not_converged_wording, process_weight,
+                              noise_model, process_weight,
                               remaining_decrease, second_moment, smoothed_covariances)
 from idbench.errors import InputError
 from idbench.expr import affine_form
@@ -270,7 +270,6 @@ class ExpectationMaximization(Method):
         converged, message, crb, opt = judge(converged, message,
                                              obj.observed_information(point.x), point.gradient,
                                              obj.names, "observed information", options["stop"])
-        message = not_converged_wording(converged, message)
         s = problem.model.system(point.x)
         point.data["x0"] = tuple(smooth(s, man, problem.x0bar, problem.P0inv,
                                         x0_known=problem.x0_known).x[0]

@@ -41,7 +41,6 @@ import numpy as np
 
 from idbench.driver import (NUMERICAL_FAILURES, Objective, ObjectiveError, Point, Run,
                             build_result, covariance, hessian_passes, judge)
-from idbench.em_steps import not_converged_wording
 from idbench.errors import EvaluationError, InputError
 from idbench.method import Method, Option
 from idbench.result import Iteration
@@ -320,7 +319,6 @@ class StatsmodelsML(Method):
         converged, message, crb, opt = judge(converged, message, H, g_end, obj.names,
                                              "central-difference Hessian of statsmodels' "
                                              "log-likelihood", options["stop"])
-        message = not_converged_wording(converged, message)
         covariance_ = covariance(H)
         if opg:         # the CRB from statsmodels' OPG, where the Hessian sees information
             ok = np.isfinite(crb) & np.all(np.isfinite(cov))
