@@ -1,7 +1,8 @@
 """The quasi-Newton start of smoothing-ml (docs/methods.md §2, §7): its default H_0
-(``initial_hessian=auto`` = ``tangent``: the Gauss–Newton matrix of J* from the tangent
-pass, the noise parameters' rows and columns from central differences of the exact
-gradient) against dense oracles, and fits from ordinary starts
+(``initial_hessian=tangent``: the Gauss–Newton matrix of J* from the tangent pass, the
+noise parameters' rows and columns from central differences of the exact gradient; with
+noise parameters ``auto`` takes the eq. 14 information instead) against dense oracles, and
+fits from ordinary starts
 that reach the maximum of the likelihood filter-error-ml's exact filter — an independent
 implementation — finds. From H_0 = I these fits stopped short (a variance run towards 0,
 or max_iter; on the reduced BO-105 model 0.13 CRB short after 50 iterations)."""
@@ -46,7 +47,8 @@ def test_tangent_start_is_gauss_newton_of_j_star_with_the_noise_columns_of_the_n
     man = data.maneuvers[0]
     z = np.where(man.mask, man.z, np.nan)
     sml = get_method("smoothing-ml")
-    objective = sml.objective(Problem(model, data), sml.parse_options({}))
+    objective = sml.objective(Problem(model, data), sml.parse_options(
+        {"initial_hessian": "tangent"}))
     assert objective.initial_hessian == "tangent"
     x = model.theta0.copy()
     H = objective.hessian_guess(x)
@@ -123,3 +125,22 @@ def test_smoothing_id_bfgs_from_the_tangent_start():
     assert newton.converged and bfgs.converged and plain.converged
     assert bfgs.iterations <= 25 and plain.iterations > 2 * bfgs.iterations
     assert np.max(np.abs(bfgs.estimates - newton.estimates) / newton.crb) < 1e-3
+
+
+def test_auto_start_with_noise_parameters_is_the_information_of_the_likelihood():
+    """initial_hessian=auto on a model with noise parameters: H_0's curvature is the eq. 14
+    information of the same likelihood — Σ ∂eᵀΣ⁻¹∂e + ½tr(Σ⁻¹∂ΣΣ⁻¹∂Σ) of an independent
+    filter by central differences (tests/test_filter_error_ml.py) — not the tangent
+    matrix; without noise parameters auto stays tangent."""
+    from test_filter_error_ml import information_by_differences
+    model, data, _ = mimo_case(DIAG, 40, 2)
+    sml = get_method("smoothing-ml")
+    objective = sml.objective(Problem(model, data), sml.parse_options({}))
+    x = model.theta0.copy()
+    M = information_by_differences(model, data, x, steady=False)
+    np.testing.assert_allclose(objective.hessian_guess(x), M, rtol=1e-5,
+                               atol=1e-7 * np.max(np.abs(M)))
+    plain = find_scenario("scalar-doublet").model("correct-q")
+    obj = sml.objective(Problem(plain, find_scenario("scalar-doublet").simulate(1)),
+                        sml.parse_options({}))
+    assert obj.guess == "tangent"

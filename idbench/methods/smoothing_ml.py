@@ -18,7 +18,8 @@ parameters (Q, R entries as expressions): their ∂/∂Q, ∂/∂R terms are exa
 
 Driver: the shared quasi-Newton (rank-two update, as smoothing-id) from H_0 = the inverse
 Gauss–Newton matrix of J* (tangent pass) with the noise parameters' columns by differences
-(``initial_hessian=auto``, :meth:`LikelihoodObjective.hessian_guess`); the curvature that
+(``initial_hessian=auto``: the eq. 14 information instead where the model has noise
+parameters; :meth:`LikelihoodObjective.hessian_guess`); the curvature that
 judges the answer and gives the CRB: the eq. 14 information of the same likelihood from the
 exact filter's analytic sensitivities (``crb=information``, the default; p sensitivity
 passes per maneuver, counted as ``sensitivity_hessian``, noise parameters included; where
@@ -41,7 +42,16 @@ class LikelihoodObjective(Objective):
         super().__init__(problem, options)
         self.steady = options["steady_state"]
         h0 = options.get("initial_hessian", "auto")
-        self.initial_hessian = "tangent" if h0 == "auto" else h0
+        if h0 == "auto":        # the information where noise parameters need it (below)
+            h0 = ("information" if problem.model.noise_parameters
+                  and self._has_information(problem) else "tangent")
+        if h0 == "information" and not self._has_information(problem):
+            from idbench.errors import InputError
+            raise InputError("option", "initial_hessian", "information needs the exact "
+                             "filter, which a diffuse P0 does not allow (use tangent)")
+        self.guess = h0 if h0 in ("information", "tangent") else None
+        # the driver's "tangent" path asks hessian_guess() for the curvature, whichever
+        self.initial_hessian = "tangent" if self.guess else h0
         self._filter_setup = None     # built on the first hessian(): evaluate() needs none
         if options.get("crb", "information") == "information" and self._has_information(problem):
             self.has_hessian = True
@@ -97,7 +107,10 @@ class LikelihoodObjective(Objective):
             raise ObjectiveError(f"sensitivities cannot be computed: {exc}") from None
 
     def hessian_guess(self, x):
-        """H_0's curvature (``initial_hessian=tangent``, docs/methods.md §7): the
+        """H_0's curvature (docs/methods.md §7). ``initial_hessian=information`` (auto's
+        choice with noise parameters and a proper or known P_0): the eq. 14 information of
+        the same likelihood (:meth:`hessian`; BO-105 with its 11 noise variances: 33–35
+        iterations where tangent takes 81–84). ``tangent`` (auto's choice otherwise): the
         Gauss–Newton matrix of the NLL's data term J* from the tangent pass (§9) — the
         log-determinant's curvature is left to the rank-two updates — with the rows and
         columns of the noise parameters, in which J* has no minimum, from central
@@ -105,6 +118,8 @@ class LikelihoodObjective(Objective):
         from idbench.methods.smoothing_id import gauss_newton_matrix
         from idbench.optimize import hessian_columns
         x = np.asarray(x, dtype=float)
+        if self.guess == "information":
+            return self.hessian(x)
         pr = self.problem
         noise = np.isin(pr.model.names, pr.model.noise_parameters)
         H = gauss_newton_matrix(pr, x, self.steady).copy()
@@ -137,8 +152,11 @@ class SmoothingML(Method):
                                   "the inverse Hessian by central differences at the start "
                                   "(2p passes), or tangent: the Gauss–Newton matrix of J* "
                                   "(tangent pass), the noise parameters' columns by "
-                                  "differences; auto (default): tangent",
-                                  ("auto", "identity", "differences", "tangent")),
+                                  "differences, or information: the eq. 14 information of "
+                                  "the same likelihood; auto (default): information with "
+                                  "noise parameters (and a P0 not diffuse), else tangent",
+                                  ("auto", "identity", "differences", "tangent",
+                                   "information")),
     }
 
     def objective(self, problem, options):
