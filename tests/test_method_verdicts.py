@@ -61,10 +61,12 @@ def test_em_stop_optimal_reaches_the_dense_likelihood_optimum():
 
 
 def test_em_out_of_iterations_says_max_iter_not_optimal():
-    """Default max_iter (50) on the example is 7 steps short of 1e-12: not converged, and the
-    message names max_iter and does not read 'optimal' (the answer is 4e-5 CRB away)."""
+    """max_iter = 50 on the example is 7 steps short of 1e-12: not converged, and the
+    message names max_iter and does not read 'optimal' (the answer is 4e-5 CRB away); em's
+    own default (1000) reaches the optimum in 57 steps."""
     model, data = scalar_example()
-    res = fit("em", model, data)
+    assert fit("em", model, data).converged
+    res = fit("em", model, data, max_iter="50")
     assert not res.converged and res.iterations == 50
     assert "max_iter = 50" in res.message and "; optimal:" not in res.message, res.message
     assert "near the optimum, but not converged" in res.message, res.message

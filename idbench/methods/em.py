@@ -35,7 +35,7 @@ from idbench.em_steps import (Moments, add_block, block_step, covariance_gradien
 from idbench.errors import InputError
 from idbench.expr import affine_form
 from idbench.linalg import sym
-from idbench.method import Method
+from idbench.method import Method, Option
 from idbench.optimize import converged_by, hessian_by_differences
 from idbench.result import Iteration
 
@@ -225,7 +225,10 @@ class ExpectationMaximization(Method):
     name = "em"
     summary = ("EM (Shumway–Stoffer): smoothed moments, exact M-step for parameters affine "
                "in Phi, Gamma_u, H, D, closed-form Q, R (ECM); exact likelihood")
-    options = {}
+    # EM converges linearly: the shipped scalar example needs 57 steps to 1e-12, scalar-noise
+    # (q, r unknown) 662 — the common default of 50 would end both "not converged"
+    options = {"max_iter": Option(int, 1000, "iteration limit (EM converges linearly: more "
+                                  "steps than the other methods' 50)")}
 
     def objective(self, problem, options):
         return EMObjective(problem, options)
