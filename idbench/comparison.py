@@ -99,7 +99,8 @@ def compare(model, dataset, compared, repeats=3, validation_data=None, sources=N
     rows = []
     for e in compared:
         if e.label in refused:
-            rows.append({"label": e.label, "method": e.label.split("/", 1)[0],
+            rows.append({"label": e.label, "method": e.label if e.label.endswith(".py")
+                         else e.label.split("/", 1)[0],
                          "options": " ".join(e.options), "converged": False,
                          "message": "refused: " + refused[e.label].line()})
             continue

@@ -92,11 +92,33 @@ def optimality(C, g, held=None):
         return crb, math.inf, False
     sigma = np.sqrt(np.clip(np.diag(Ci), 1e-300, None))
     crb[ok] = sigma
-    free = ok & ~(np.zeros(size, bool) if held is None else held)
-    if not free.any():
-        return crb, 0.0, True
-    step = spd_solve(C[np.ix_(free, free)], g[free])
-    return crb, float(np.max(np.abs(step) / crb[free])), True
+    held = np.zeros(size, bool) if held is None else held
+    free = ok & ~held
+    opt = 0.0
+    if free.any():
+        step = spd_solve(C[np.ix_(free, free)], g[free])
+        opt = float(np.max(np.abs(step) / crb[free]))
+    together = _nonzero_rows(C) & ~ok & ~held
+    if together.any():      # parameters informed only in combination: test those directions
+        opt = max(opt, _informed_directions_step(C, g, together | free))
+    return crb, opt, True
+
+
+def _informed_directions_step(C, g, sel):
+    """The remaining Newton step along every direction C informs among the parameters
+    ``sel``, in that direction's own CRB: max_k |v_kᵀg̃|/sqrt(λ_k) over the eigenpairs of the
+    unit-diagonal D^-½ C D^-½ (g̃ = D^-½ g) with λ_k above NULL_DIRECTION × the largest —
+    where single parameters have no CRB (informed only together), the combination they are
+    informed in must still be at its optimum."""
+    idx = np.flatnonzero(sel)
+    d = np.diag(C)[idx]
+    if not np.all(d > 0):
+        return math.inf
+    S = C[np.ix_(idx, idx)] / np.sqrt(np.outer(d, d))
+    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    keep = w > NULL_DIRECTION * np.max(np.abs(w))
+    return float(np.max(np.abs(V[:, keep].T @ (g[idx] / np.sqrt(d))) / np.sqrt(w[keep]),
+                        initial=0.0))
 
 
 def covariance(C):
@@ -479,13 +501,16 @@ def hessian_passes(problem):
 
 GRADIENT_CHECK_STEPS = (1e-4, 1e-6)   # relative steps along the scaled direction
 GRADIENT_CHECK_TOL = 1e-3             # relative disagreement that fails the check
+GRADIENT_CHECK_ROUNDING = 1e3 * np.finfo(float).eps   # × |J| / h: the differences' rounding
 
 
 def gradient_check(objective, x):
     """A plug-in's gradient against its own cost at the start values x: ∇J·d against the
     central difference (J(x + hd) − J(x − hd)) / 2h along a seeded random direction d
     (scaled by max(|x_i|, 1e-3)), at two steps h, so that truncation and rounding errors
-    cannot both exceed the tolerance. "" when they agree (or the check cannot be made there:
+    cannot both exceed the tolerance; a disagreement within the differences' rounding,
+    GRADIENT_CHECK_ROUNDING·|J|/h (a start at the optimum, where ∇J·d is itself rounding),
+    passes. "" when they agree (or the check cannot be made there:
     a point where the cost fails), else the message that makes the fit not converged: a
     stationary point of a wrong gradient is not an optimum. Passes counted as KIND_check."""
     with counted_as(objective.problem, "_check"):
@@ -499,7 +524,8 @@ def gradient_check(objective, x):
             if plus is None or minus is None or not np.isfinite(plus.cost - minus.cost):
                 return ""
             fd = (plus.cost - minus.cost) / (2 * h)
-            errs.append((abs(fd - gd) / max(abs(fd), abs(gd), 1e-300), fd))
+            floor = GRADIENT_CHECK_ROUNDING * abs(pt.cost) / h
+            errs.append((max(abs(fd - gd) - floor, 0.0) / max(abs(fd), abs(gd), 1e-300), fd))
     err, fd = min(errs)
     if err <= GRADIENT_CHECK_TOL:
         return ""
@@ -669,6 +695,5 @@ def drive(method, objective, options):
         result = copy.copy(result)     # (not dataclasses.replace: no second __post_init__)
         object.__setattr__(result, "passes", dict(objective.problem.passes))
         if wrong:
-            object.__setattr__(result, "converged", False)
-            object.__setattr__(result, "message", wrong + "; " + result.message)
+            result._not_converged(wrong, "a stationary point of a wrong gradient")
     return result

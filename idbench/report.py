@@ -23,8 +23,8 @@ SHORT = {"smoothing-id": "SI", "filter-error-ml": "ML", "augmented-smoother": "N
 COLORS = {"smoothing-id": "C3", "filter-error-ml": "C0", "augmented-smoother": "C2",
           "smoothing-ml": "C4", "output-error": "C5", "equation-error": "C7", "em": "C8",
           "statsmodels-ml": "C9"}
-SPARE_COLORS = ("C1", "C6", "black", "gold", "navy", "lime", "teal", "maroon", "orchid",
-                "olive", "slategray", "coral")
+SPARE_COLORS = ("C6", "gold", "navy", "lime", "teal", "maroon", "orchid", "olive",
+                "slategray", "coral")   # not C1 nor black: the validation figure's start, truth
 
 
 def method_colors(methods):

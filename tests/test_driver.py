@@ -5,6 +5,7 @@ from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from idbench.driver import OPTIMAL_STEP, Objective, Point, gauss_newton
 
@@ -78,3 +79,19 @@ def test_parameters_identifiable_only_together_get_a_null_crb(tmp_path, capsys):
         crb = {k: v["crb"] for k, v in doc["parameters"].items()}
         assert crb["h"] is None and crb["g"] is None and crb["a"] > 0, (method, crb)
         assert "no information on h, g alone" in doc["message"] and doc["converged"]
+
+
+def test_a_combination_informed_only_together_must_still_be_at_its_optimum():
+    """C = JᵀJ with J = [[1, 0, 0], [0, 0.6, 0.5]] (parameters a, h, g; the data inform a
+    and 0.6h + 0.5g, not h or g alone): a gradient along the informed combination is a
+    remaining Newton step in that combination's own CRB — not optimal, though h and g have
+    no CRB of their own — and a zero one is optimal."""
+    from idbench.driver import optimality
+    J = np.array([[1.0, 0.0, 0.0], [0.0, 0.6, 0.5]])
+    C = J.T @ J
+    crb, opt, pd = optimality(C, J.T @ np.array([0.0, 0.5]))
+    assert pd and np.isinf(crb[1]) and np.isinf(crb[2]) and crb[0] == 1.0
+    # by hand: c = 0.6h + 0.5g has information 1 (its residual's weight) and gradient 0.5
+    # (the residual 0.5), so its Newton step is 0.5 in units of its CRB 1
+    assert opt == pytest.approx(0.5, rel=1e-12)
+    assert optimality(C, np.zeros(3))[1] == 0.0

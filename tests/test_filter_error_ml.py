@@ -203,8 +203,9 @@ def assert_gradient_matches_differences(model, variant, spread):
     J, g = METHOD.evaluate(problem, x, opts)
     assert np.isfinite(J) and g.shape == x.shape
     fd = central_differences(problem, x, opts)
-    # 1e-6 relative (to the largest component; central-difference error is ~1e-9 here)
-    np.testing.assert_allclose(g, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+    # 5e-8 relative (to the largest component; central-difference error is ~1e-9 here, the
+    # perturbed filters' forward differences ~5e-7: an approximate gradient fails)
+    np.testing.assert_allclose(g, fd, rtol=0, atol=5e-8 * np.max(np.abs(fd)))
 
 
 @pytest.mark.parametrize("time", ["discrete", "continuous"])

@@ -345,3 +345,24 @@ def test_a_folder_plug_in_that_shadows_a_shipped_method_is_said(tmp_path, monkey
     assert registry()["smoothing-id"].origin == str(path)
     err = capsys.readouterr().err
     assert f"plug-in {path} replaces idbench's own method 'smoothing-id'" in err
+
+
+def test_the_gradient_check_passes_a_correct_plug_in_started_at_its_optimum(
+        tmp_path, fresh_registry):
+    """At the optimum ∇J·d is rounding on both sides of the check: a correct plug-in
+    restarted from its own estimates stays converged (it once read 'relative error 0.16')."""
+    import idbench
+    src = (ROOT / "idbench" / "methods" / "template_method.py").read_text()
+    path = tmp_path / "mine.py"
+    path.write_text(src.replace('name = "template"', 'name = "mine"'))
+    scalar = ROOT / "examples" / "scalar"
+    first = idbench.identify(scalar / "model.toml", [scalar / "doublet.csv"], str(path))
+    assert first.converged, first.message
+    text = (scalar / "model.toml").read_text()
+    text = text.replace("a = { initial = 0.7,", f"a = {{ initial = {float(first.estimates[0])!r},")
+    text = text.replace("h = { initial = 0.3,", f"h = {{ initial = {float(first.estimates[1])!r},")
+    model = tmp_path / "at_optimum.toml"
+    model.write_text(text)
+    again = idbench.identify(model, [scalar / "doublet.csv"], str(path))
+    assert again.converged, again.message
+    assert not again.message.startswith("the gradient disagrees")
