@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +46,8 @@ class Entry:
     plug-in ``PATH.py``), the method it runs and its "KEY=VALUE" options."""
     label: str
     options: tuple = ()
+    method: object = field(default=None, compare=False)     # the resolved Method
+    parsed: dict = field(default=None, compare=False)       # its parsed options
 
 
 def entries(methods_text, option_pairs):
@@ -70,8 +72,9 @@ def entries(methods_text, option_pairs):
         options[label].append(kv)
     out = []
     for label in labels:
-        get_method(label).parse_options(options[label])
-        out.append(Entry(label, tuple(options[label])))
+        meth = get_method(label)
+        out.append(Entry(label, tuple(options[label]), meth,
+                         meth.parse_options(options[label])))
     return out
 
 
@@ -130,17 +133,11 @@ def compare(model, dataset, compared, repeats=3, validation_data=None, sources=N
 def _timed(model, dataset, compared, fits, repeats):
     """{label: median process CPU s of ``repeats`` interleaved fits} (one BLAS thread; the
     fits already made were the warm-up); the first fit's CPU where ``repeats`` is 0."""
-    from .method import get_method
     from .problem import Problem
     if repeats < 1:
         return {k: float(f.cpu_seconds) for k, f in fits.items()}
-    jobs = {}
-    for e in compared:
-        if e.label in fits:
-            meth = get_method(e.label)
-            opts = meth.parse_options(list(e.options))
-            jobs[e.label] = (meth.fit, lambda meth=meth, opts=opts: (Problem(model, dataset),
-                                                                     opts))
+    jobs = {e.label: (e.method.fit, lambda e=e: (Problem(model, dataset), e.parsed))
+            for e in compared if e.label in fits}
     with timing.one_thread():
         samples = timing.interleaved(jobs, repeats)
     return {k: timing.quartiles(v)[0] for k, v in samples.items()}
@@ -244,12 +241,12 @@ def write(folder, doc):
 
 def json_text(doc):
     """The document as indented JSON, non-finite numbers as null."""
+    from .export import num
+
     def clean(v):
         if isinstance(v, dict):
             return {k: clean(x) for k, x in v.items()}
         if isinstance(v, (list, tuple)):
             return [clean(x) for x in v]
-        if isinstance(v, (float, np.floating)):
-            return float(v) if math.isfinite(v) else None
-        return v
+        return num(v) if isinstance(v, (float, np.floating)) else v
     return json.dumps(clean(doc), indent=1, allow_nan=False) + "\n"
