@@ -1339,6 +1339,14 @@ def affine_into(A, B, G, u, w, k, x, out):
 
 
 @njit(cache=True)
+def simulate_states(Phi, Gu, Gw, u, w, x0, xs):
+    """x_{k+1} = Φx_k + Γu u_k + Γw w_k from x_0 into xs (N, n), w (N, q) given."""
+    xs[0] = x0
+    for k in range(xs.shape[0] - 1):
+        affine_into(Phi, Gu, Gw, u, w, k, xs[k], xs[k + 1])
+
+
+@njit(cache=True)
 def _tangent_into(A, dA, dB, with_a, with_b, X, x, u, k, out):
     """out ← A X (+ ∂A x if with_a) (+ ∂B u_k if with_b): one sensitivity recursion row set
     (∂x_{k+1} = Φ∂x_k + ∂Φx_k + ∂Γu u_k, or ∂ŷ_k = H∂x_k + ∂Hx_k + ∂Du_k)."""

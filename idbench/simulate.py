@@ -12,6 +12,7 @@ import numpy as np
 
 from .data import Dataset, make_maneuver, measured_inputs, model_inputs, prepare
 from .errors import InputError, quote
+from .kernels import simulate_states
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenario files
 
@@ -145,12 +146,13 @@ def simulate_outputs(system, u, x0, rng):
         Lr = np.linalg.cholesky(system.R)
         w = rng.standard_normal((N, q)) @ Lq.T
         v = rng.standard_normal((N, m)) @ Lr.T
-    x = np.array(x0, dtype=float).reshape(n)
-    z = np.empty((N, m))
-    for k in range(N):
-        z[k] = system.H @ x + system.D @ u[k] + v[k]
-        x = system.Phi @ x + system.Gamma_u @ u[k] + system.Gamma_w @ w[k]
-    return z
+    f = lambda a: np.ascontiguousarray(a, dtype=float)
+    u = f(u).reshape(N, system.Gamma_u.shape[1])
+    x = np.empty((N, n))
+    if N:
+        simulate_states(f(system.Phi), f(system.Gamma_u), f(system.Gamma_w), u, f(w),
+                        f(x0).reshape(n), x)
+    return x @ system.H.T + u @ system.D.T + v
 
 
 def _merge(doc, overrides):

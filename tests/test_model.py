@@ -162,3 +162,32 @@ def test_run_away_message_through_the_command_line(tmp_path, capsys):
     assert "CRB at the last iterate: small because the cost flattens out along them, " \
         "not an optimum" in msg, msg
     assert "; optimal" not in msg, msg
+
+
+def test_simulate_outputs_follows_the_state_equation_sample_by_sample():
+    """z_k = H x_k + D u_k + v_k, x_{k+1} = Φx_k + Γu u_k + Γw w_k: the compiled recursion
+    against the equations written out per sample, with the same draws (w from Q's, v from
+    R's Cholesky factor, in that order), on a MIMO system with feedthrough and without noise."""
+    from types import SimpleNamespace
+
+    from idbench.simulate import simulate_outputs
+    rng = np.random.default_rng(7)
+    n, nu, q, m, N = 3, 2, 2, 2, 200
+    Phi = rng.standard_normal((n, n))
+    Phi *= 0.9 / max(abs(np.linalg.eigvals(Phi)))
+    Q, R = np.diag([0.3, 0.1]), np.array([[0.2, 0.05], [0.05, 0.1]])
+    sys_ = SimpleNamespace(Phi=Phi, Gamma_u=rng.standard_normal((n, nu)),
+                           Gamma_w=rng.standard_normal((n, q)),
+                           H=rng.standard_normal((m, n)), D=rng.standard_normal((m, nu)),
+                           Q=Q, R=R)
+    u, x0 = rng.standard_normal((N, nu)), rng.standard_normal(n)
+    draws = np.random.default_rng(3)
+    w = draws.standard_normal((N, q)) @ np.linalg.cholesky(Q).T
+    v = draws.standard_normal((N, m)) @ np.linalg.cholesky(R).T
+    for noisy in (True, False):
+        x, expect = x0.copy(), np.empty((N, m))
+        for k in range(N):
+            expect[k] = sys_.H @ x + sys_.D @ u[k] + (v[k] if noisy else 0.0)
+            x = Phi @ x + sys_.Gamma_u @ u[k] + (sys_.Gamma_w @ w[k] if noisy else 0.0)
+        got = simulate_outputs(sys_, u, x0, np.random.default_rng(3) if noisy else None)
+        np.testing.assert_allclose(got, expect, rtol=1e-12, atol=1e-12)
