@@ -24,6 +24,12 @@ report shows (the ``[bench.report]`` table).
   (default: the truth's own modes).
 
 Every CPU-ratio, timing and iteration table covers all scenarios whatever they declare.
+
+A key of [bench] (:data:`BENCH_KEYS`), of a variant's [bench] (only ``methods`` and
+``options``: :data:`VARIANT_BENCH_KEYS`), of [bench.report] or of any table in it (a claim
+table, ``fig2``, ``estimates``, ``modes``; ``titles`` and ``notes`` are keyed by section)
+that is not known is an InputError at that key, e.g. ``bench.report.claims[2].varients``,
+with the known key nearest to it ("did you mean 'variants'?", :func:`idbench.model.did_you_mean`).
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ from pathlib import Path
 
 from .data import measured_inputs
 from .errors import InputError, quote
+from .model import _unknown, did_you_mean
 from .simulate import find_scenario
 
 REFERENCE = Path(__file__).resolve().parent / "reference"
@@ -59,6 +66,13 @@ RATIO_CLAIMS = {"gradient_cpu_ratio": "gradient", "total_cpu_ratio": "total",
                 "per_iteration_cpu_ratio": "iteration"}
 REPORT_KEYS = {"title", "intro", "sections", "claims", "titles", "notes", "fig2",
                "estimates", "modes"}
+BENCH_KEYS = {"default", "methods", "seeds", "repeats", "options", "grid",
+              "validation_outputs", "report"}
+VARIANT_BENCH_KEYS = {"methods", "options"}     # what a variant's [bench] may override
+CLAIM_KEYS = {"claim", "variants"}
+FIG2_KEYS = {"parameter"}
+ESTIMATES_KEYS = {"reference", "key", "columns", "start", "digits"}
+MODES_KEYS = {"reference", "column", "label"}
 
 
 def load(spec):
@@ -95,9 +109,9 @@ def _positive_int(src, doc, key, where):
 def validate(scenario):
     """InputError (naming the file and the key) unless the scenario can run: a
     [simulation] table, a true value for every parameter, a valid model for the truth and
-    for every variant, known methods and valid options in [bench], a [bench.grid] of two
-    parameters, validation outputs among the outputs, input designs that simulate, and a
-    valid [bench.report] (:func:`report_spec`)."""
+    for every variant, known keys (module doc), methods and valid options in [bench], a
+    [bench.grid] of two parameters, validation outputs among the outputs, input designs
+    that simulate, and a valid [bench.report] (:func:`report_spec`)."""
     src, doc = scenario.path, scenario.doc
     if "simulation" not in doc:
         raise InputError(src, "simulation", "missing: a scenario needs a [simulation] table "
@@ -114,7 +128,12 @@ def validate(scenario):
         if not isinstance(variants[v], dict):
             raise InputError(src, f"variants.{v}", "must be a table")
         scenario.model(v)
+        _unknown(src, f"variants.{v}.bench", _table(src, variants[v], "bench",
+                                                    f"variants.{v}.bench"), VARIANT_BENCH_KEYS)
     bench = _table(src, doc, "bench")
+    _unknown(src, "bench", bench, BENCH_KEYS)
+    if "default" in bench and not isinstance(bench["default"], bool):
+        raise InputError(src, "bench.default", "must be true or false")
     _positive_int(src, bench, "seeds", "bench.seeds")
     _positive_int(src, bench, "repeats", "bench.repeats")
     for key, most in (("seeds", MAX_SEEDS), ("repeats", MAX_REPEATS)):
@@ -128,7 +147,7 @@ def validate(scenario):
     for m in methods:
         if m.split("/", 1)[0] not in reg:
             raise InputError(src, "bench.methods", f"unknown method {quote(m)} (known: "
-                             f"{', '.join(sorted(reg))})")
+                             f"{', '.join(sorted(reg))}){did_you_mean(m.split('/', 1)[0], reg)}")
     for v in scenario.variants:
         own = bench_settings(scenario, v).get("methods", methods)
         if not isinstance(own, list) or not all(isinstance(m, str) and m.split("/", 1)[0]
@@ -139,7 +158,8 @@ def validate(scenario):
         for m in opts:
             base = m.split("/", 1)[0]
             if base not in reg:
-                raise InputError(src, f"bench.options.{m}", "not a known method")
+                raise InputError(src, f"bench.options.{m}", "not a known method (known: "
+                                 f"{', '.join(sorted(reg))}){did_you_mean(base, reg)}")
             if not isinstance(opts[m], dict):
                 raise InputError(src, f"bench.options.{m}", "must be a table of options")
             if reg[base].cls is None:
@@ -154,7 +174,8 @@ def validate(scenario):
             raise InputError(src, "bench.grid", "needs exactly two parameters")
         for name, spec in grid.items():
             if name not in truth.names:
-                raise InputError(src, f"bench.grid.{name}", "not a parameter")
+                raise InputError(src, f"bench.grid.{name}", "not a parameter (parameters: "
+                                 f"{', '.join(truth.names)}){did_you_mean(name, truth.names)}")
             if (not isinstance(spec, list) or len(spec) != 3
                     or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                and math.isfinite(x) for x in spec)
@@ -235,26 +256,30 @@ def report_spec(scenario):
     rep = doc.get("bench", {}).get("report", {})
     if not isinstance(rep, dict):
         raise InputError(src, "bench.report", "must be a table")
-    for key in rep:
-        if key not in REPORT_KEYS:
-            raise InputError(src, f"bench.report.{key}", f"unknown key (known: "
-                             f"{', '.join(sorted(REPORT_KEYS))})")
+    _unknown(src, "bench.report", rep, REPORT_KEYS)
     sections = rep.get("sections", default_sections(doc))
     if not isinstance(sections, list):
         raise InputError(src, "bench.report.sections", "must be an array of section names")
     for s in sections:
         if not isinstance(s, str) or s not in SECTIONS:
             raise InputError(src, "bench.report.sections", f"unknown section {quote(s)} (known: "
-                             f"{', '.join(SECTIONS)})")
+                             f"{', '.join(SECTIONS)}){did_you_mean(s, SECTIONS)}")
     names = [str(k) for k in doc.get("parameters", {})]
     known = read_claims()
     claims = []
+    if not isinstance(rep.get("claims", []), list):
+        raise InputError(src, "bench.report.claims", "must be an array of claims (a claim's "
+                         "text or a table { claim = \"…\", variants = [\"…\"] })")
     for i, c in enumerate(rep.get("claims", [])):
         where = f"bench.report.claims[{i}]"
         c = {"claim": c} if isinstance(c, str) else c
-        if not isinstance(c, dict) or set(c) - {"claim", "variants"} or "claim" not in c:
+        if not isinstance(c, dict):
             raise InputError(src, where, "must be a claim's text or a table "
                              "{ claim = \"…\", variants = [\"…\"] }")
+        _unknown(src, where, c, CLAIM_KEYS)
+        if "claim" not in c:
+            raise InputError(src, f"{where}.claim", "missing (the claim's text, a row of "
+                             "reference/paper_claims.csv)")
         if not isinstance(c["claim"], str) or c["claim"] not in known:
             raise InputError(src, where, f"no such row in reference/paper_claims.csv: "
                              f"{quote(c['claim'])}")
@@ -267,20 +292,24 @@ def report_spec(scenario):
             raise InputError(src, f"{where}.variants", "must be a list of variant names")
         for v in variants or []:
             if v not in scenario.variants:
-                raise InputError(src, f"{where}.variants", f"unknown variant {quote(v)}")
+                raise InputError(src, f"{where}.variants", f"unknown variant {quote(v)}"
+                                 f"{did_you_mean(v, scenario.variants)}")
         claims.append({"claim": c["claim"], "value": known[c["claim"]],
                        "parsed": list(parsed), "variants": variants})
     titles, notes = (_table(src, rep, k, f"bench.report.{k}") for k in ("titles", "notes"))
     for what, table in (("titles", titles), ("notes", notes)):
+        _unknown(src, f"bench.report.{what}", table, SECTIONS)      # keyed by section
         for k, v in table.items():
-            if k not in SECTIONS or not isinstance(v, str):
-                raise InputError(src, f"bench.report.{what}.{k}", "must name a section and "
-                                 "be a string")
+            if not isinstance(v, str):
+                raise InputError(src, f"bench.report.{what}.{k}", "must be a string")
     fig2 = _table(src, rep, "fig2", "bench.report.fig2")
+    _unknown(src, "bench.report.fig2", fig2, FIG2_KEYS)
     param = fig2.get("parameter", names[0] if names else "")
     if param not in names:
-        raise InputError(src, "bench.report.fig2.parameter", f"{quote(param)} is not a parameter")
+        raise InputError(src, "bench.report.fig2.parameter", f"{quote(param)} is not a "
+                         f"parameter{did_you_mean(param, names)}")
     est = dict(_table(src, rep, "estimates", "bench.report.estimates"))
+    _unknown(src, "bench.report.estimates", est, ESTIMATES_KEYS)
     for key, kind in (("digits", int), ("start", bool), ("columns", dict), ("key", str),
                       ("reference", str)):
         if key in est and (not isinstance(est[key], kind)
@@ -289,6 +318,7 @@ def report_spec(scenario):
     if "reference" in est and "key" not in est:
         raise InputError(src, "bench.report.estimates.key", "needed with a reference")
     modes = dict(_table(src, rep, "modes", "bench.report.modes"))
+    _unknown(src, "bench.report.modes", modes, MODES_KEYS)
     if "reference" in modes and "column" not in modes:
         raise InputError(src, "bench.report.modes.column", "needed with a reference")
     for where, table, need in (("estimates", est, ("key",)), ("modes", modes, ("column",))):
@@ -380,13 +410,6 @@ def _finite(src, where, value):
     if not math.isfinite(v):
         raise InputError(src, where, f"must be finite, got {quote(value)}")
     return v
-
-
-def _unknown(src, where, table, known):
-    extra = sorted(set(table) - set(known))
-    if extra:
-        raise InputError(src, f"{where}.{extra[0]}" if where else extra[0],
-                         f"unknown key (known: {', '.join(sorted(known))})")
 
 
 def _design(src, where, spec, N):
