@@ -42,6 +42,15 @@ information eq. 14 without the ln|R̄| term) and re-estimated at every new θ. T
 cost is then the concentrated likelihood J(θ, R̄(θ)); by the envelope theorem its
 gradient is exactly eq. 12 when every measured sample is complete (with partially
 measured samples R̄ is not the exact minimizer and eq. 12 is an approximation).
+That cost depends on Q, R only through the gain, which (Q, R) → (cQ, cR) leaves unchanged
+when the filter is steady or starts from P_0 = 0 (the initial state known or estimated):
+only the ratio of Q to R is identifiable. A model whose noise parameters can represent that
+common scale is therefore an InputError on ``noise`` before the fit
+(:func:`scale_free_noise`): every entry of Q and R that is not a zero is linear in the
+noise parameters without a constant term (e.g. ``"q"``, ``"2*q"``), none of those appears
+in [matrices] and none has a prior — so θ_noise → cθ_noise is (cQ, cR). Other
+parameterizations of a free scale (``"exp(lq)"``) are not detected; a proper P_0 with the
+time-varying filter informs the scale only through its transient and is not refused.
 
 Step with sensitivities (Gauss–Newton): θ ← θ − M⁻¹∇J with the information of eq. 14,
 M_ij = Σ ∂_iνᵀR̄⁻¹∂_jν (+ ½Σ tr(R̄⁻¹∂_iR̄R̄⁻¹∂_jR̄) with innovation_covariance=riccati,
@@ -68,6 +77,32 @@ import numpy as np
 from idbench.driver import Objective, ObjectiveError, Point
 from idbench.errors import InputError
 from idbench.method import Method, Option
+
+
+def scale_free_noise(model):
+    """The noise parameters whose common scale c (θ_noise → cθ_noise, giving cQ, cR) the
+    model can represent, or () if it cannot: every entry of Q and of R is either the number
+    0 or an expression linear in parameters with no constant term (affine form with
+    c = 0), those parameters appear in no [matrices] entry and none has a prior. A number
+    other than 0 in Q or R (an R or Q of numbers included) fixes the scale; with no
+    process noise (Q of size 0) R alone is checked."""
+    from idbench.expr import affine_form
+    for key in ("Q", "R"):
+        mat = model.noise.get(key)
+        if mat is None:
+            if np.any(getattr(model, key)):
+                return ()
+            continue
+        if np.any(mat.constant) or any(
+                (form := affine_form(ex)) is None or form[0] != 0.0 for _, _, ex in mat.entries):
+            return ()
+    names = set(model.noise_parameters)
+    elsewhere = {name for mat in model.matrices.values() for _, _, ex in mat.entries
+                 for name in ex.names}
+    if not names or names & elsewhere or any(
+            par.prior_std for par in model.parameters if par.name in names):
+        return ()
+    return model.noise_parameters
 
 
 class FilterErrorObjective(Objective):
@@ -98,6 +133,15 @@ class FilterErrorObjective(Objective):
             self.initial_hessian = "differences"   # H_0 = the inverse information at the start
         self.setup = Setup(problem, st)
         model = problem.model
+        if st.estimated and (st.steady or not np.any(self.setup.P0)):
+            scaled = scale_free_noise(model)
+            if scaled:
+                raise InputError(model.source, "noise", "with innovation_covariance="
+                                 "estimated only the ratio of Q to R is identifiable: every "
+                                 f"entry of Q and R is free ({', '.join(scaled)}) and the "
+                                 "estimated R̄ absorbs their common scale; fix one noise "
+                                 "scale (a number in Q or R, or a prior) or use "
+                                 "innovation_covariance=riccati")
         if st.steady:
             self._check_steady_filter(model)
         self.note = ("; warning: the steady-state filter starts at x̄_0 with the initial "
