@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test,peers,dask,jax]"
+	$(BIN)/python -m idbench.warmup --jobs 2
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -12,7 +12,6 @@ import numpy as np
 
 from .data import Dataset, make_maneuver, measured_inputs, model_inputs, prepare
 from .errors import InputError, quote
-from .kernels import simulate_states
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"   # shipped scenario files
 
@@ -146,6 +145,7 @@ def simulate_outputs(system, u, x0, rng):
         Lr = np.linalg.cholesky(system.R)
         w = rng.standard_normal((N, q)) @ Lq.T
         v = rng.standard_normal((N, m)) @ Lr.T
+    from .kernels import simulate_states      # numba: imported on first use (cli startup)
     f = lambda a: np.ascontiguousarray(a, dtype=float)
     u = f(u).reshape(N, system.Gamma_u.shape[1])
     x = np.empty((N, n))
