@@ -89,8 +89,9 @@ class Method:
                 raise InputError("option", key, "given twice")
             seen.add(key)
             if key not in spec:
+                from .model import did_you_mean
                 raise InputError("option", key, f"unknown option for {self.name} "
-                                 f"(known: {', '.join(sorted(spec))})")
+                                 f"(known: {', '.join(sorted(spec))}){did_you_mean(key, spec)}")
             out[key] = value if not isinstance(value, str) else spec[key].parse(key, value)
         if out["max_iter"] is not None and out["max_iter"] < 0:
             raise InputError("option", "max_iter", "must be ≥ 0")
@@ -223,8 +224,10 @@ def get_method(name):
     else:       # "BASE/LABEL": method BASE under a label of the benchmark's (own options)
         entry = registry().get(name.split("/", 1)[0])
     if entry is None:
-        known = ", ".join(sorted(k for k, e in registry().items() if e.cls))
-        raise InputError("option", "--method", f"unknown method {name!r} (known: {known})")
+        from .model import did_you_mean
+        names = sorted(k for k, e in registry().items() if e.cls)
+        raise InputError("option", "--method", f"unknown method {name!r} (known: "
+                         f"{', '.join(names)}){did_you_mean(name.split('/', 1)[0], names)}")
     if entry.cls is None:
         raise InputError("option", "--method", f"{name} is unavailable: {entry.reason}")
     return entry.cls()

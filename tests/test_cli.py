@@ -349,3 +349,18 @@ def test_the_documented_method_options_are_the_declared_ones():
     text = (root / "docs" / "cli.md").read_text(encoding="utf-8")
     assert sorted(tool.METHODS) == sorted(shipped_methods())     # every shipped method listed
     assert tool.documented(text) == options_table(tool.METHODS)
+
+
+@pytest.mark.parametrize("extra, field, hint", [
+    (["--option", "max_iters=3"], "max_iters", "; did you mean 'max_iter'?"),
+    (["--method", "smoothing-di"], "--method", "; did you mean 'smoothing-id'?"),
+])
+def test_a_misspelled_option_or_method_is_named_with_the_nearest_known(capsys, tmp_path,
+                                                                       extra, field, hint):
+    out_file = tmp_path / "fit.json"
+    code, out, err = run(capsys, "identify", str(EXAMPLE / "model.toml"),
+                         str(EXAMPLE / "doublet.csv"), *extra, "--output", str(out_file))
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and f"option: {field}: unknown" in err, err
+    assert err.rstrip().endswith(hint), err
+    assert not out_file.exists()
