@@ -64,6 +64,9 @@ IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
 P_STUDY = ("smoothing-ml-steady-p2", "smoothing-ml-steady-noise")   # BO-105 only
 JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
 JAX_MEMORY_LIMIT = 4e9     # B: a JAX row whose XLA buffers would exceed this is extrapolated
+JAX_MIN_N = 10000          # JAX rows from this N on: XLA compiles per record length (~20 s
+                           # for the three rows), and its goals concern N ≥ 1e5
+JAX_UNTIMED_MAX_N = 100000  # the first JAX size is compiled without a prediction up to this N
 SIZES = (1000, 10000, 100000, 1000000)
 QUICK_SIZES = (10000,)
 MEMORY_SIZES = SIZES           # steady smoother, BO-105, each in its own child process
@@ -360,29 +363,17 @@ def time_calls(calls, counts):
         return timing.interleaved(jobs, counts)
 
 
-def _jax_warm_up(model, man):
-    """{JAX label: CPU s per sample} of one compiled call on a short record (compiled
-    first), the budget's first prediction."""
-    peer = jax_peer.Peer(model, man)
-    pred = {}
-    with timing.one_thread():
-        for k in peer.labels:
-            peer.compile(k)
-            peer.call(k)
-            pred[k] = timing.cpu_seconds(lambda k=k: peer.call(k)) / man.N
-    return pred
-
-
 def _jax_calls(model, man, calls, budget):
-    """The JAX peer on one record (jax_peer): {label: call, or None where not run} and
-    {label: (compile CPU s, XLA temporary MB)}. ``budget`` {label: True where its predicted
-    time is within the budget}: only those are compiled; a compiled one whose buffers exceed
+    """The JAX peer on one record (jax_peer): {label: call, or None where not run},
+    {label: (compile CPU s, XLA temporary MB)} and {label: CPU s of its first compiled call
+    here} (the prediction of its repeats). ``budget`` {label: True where its predicted time
+    is within the budget}: only those are compiled; a compiled one whose buffers exceed
     JAX_MEMORY_LIMIT is not run. The matrices are checked equal to idbench's (1e-10), and
     each run label's cost and gradient to those of its idbench row (jax_peer.REFERENCE,
     1e-8 relative): AssertionError otherwise."""
     peer = jax_peer.Peer(model, man)
     peer.check_system()
-    out, info = {}, {}
+    out, info, first = {}, {}, {}
     with timing.one_thread():
         for k in peer.labels:
             out[k] = None
@@ -395,7 +386,8 @@ def _jax_calls(model, man, calls, budget):
             J, g = calls[jax_peer.REFERENCE[k]]()
             peer.check(k, J, g)
             out[k] = lambda k=k: peer.call(k)
-    return out, info
+            first[k] = timing.cpu_seconds(out[k])
+    return out, info, first
 
 
 def _exact_steps(model, man):
@@ -487,21 +479,21 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
             for k, f in warm.items():
                 pred[k] = timing.cpu_seconds(f) / WARMUP_N   # s per sample
         use_jax = label == "bo105" and jax_peer.available()
-        if use_jax:
-            pred.update(_jax_warm_up(model, record(WARMUP_N)))
         last = {}
         for N in sizes:
             man = record(N)
             calls = _calls(model, man, others)
             jax_info = {}
-            if use_jax:
-                peer_calls, jax_info = _jax_calls(model, man, calls, {
-                    k: pred[k] * N <= single for k in JAX_IMPLEMENTATIONS})
+            if use_jax and N >= JAX_MIN_N:       # a label not yet timed: compiled up to
+                peer_calls, jax_info, first = _jax_calls(model, man, calls, {   # 1e5
+                    k: pred[k] * N <= single if k in pred else N <= JAX_UNTIMED_MAX_N
+                    for k in JAX_IMPLEMENTATIONS})
                 calls.update(peer_calls)
+                pred.update({k: t / N for k, t in first.items()})
             E = _exact_steps(model, man)
             counts = {}
             for k in calls:
-                t = pred[k] * N
+                t = pred.get(k, math.inf) * N
                 if t <= single and calls[k] is not None:
                     counts[k] = max(1, min(R, int(total / max(t, 1e-9))))
             if progress:
@@ -511,6 +503,8 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
                     for k, (c, mb) in jax_info.items()), flush=True)
             samples = time_calls(calls, counts)
             for k in calls:
+                if k not in pred:                # a JAX label never compiled: no row
+                    continue
                 f = flops(k, d, N, E)
                 if samples.get(k):
                     med, q25, q75 = timing.quartiles(samples[k])
