@@ -40,6 +40,8 @@ NUMERICAL_FAILURES = (LinAlgError, ValueError, FloatingPointError, ZeroDivisionE
 OPTIMAL_STEP = 1e-3     # optimal: the remaining Newton step is below 1e-3 CRB in every parameter
 OPTIMAL_TOL = 1e-12     # stop=optimal: relative change of J where the quasi-Newton iterations end
 POLISH_ROUNDS = 3       # quasi-Newton restarts from the exact Hessian while not yet optimal
+LIKELY_LAST = 10.0      # the next point's predicted Newton step within this × OPTIMAL_STEP:
+                        # the run likely ends there (likely_last)
 NO_INFORMATION = 1e-12  # a curvature row below this × the largest diagonal: no information
 NULL_DIRECTION = 1e-10  # an eigenvalue of the unit-diagonal curvature below this × the largest:
                         # a direction the data do not inform (parameters identifiable only
@@ -53,12 +55,30 @@ def _nonzero_rows(C):
     return np.max(np.abs(C), axis=1, initial=0.0) > NO_INFORMATION * scale
 
 
-def informed(C):
+def informed(C, ident=None):
     """Parameters the curvature C informs: a row of C not (numerically) zero, and no share
     above NULL_SHARE in a direction C does not inform — an eigenvector v of the unit-diagonal
     D^-½ C D^-½ (D = diag C) whose eigenvalue is below NULL_DIRECTION × the largest in
     magnitude (such as the pair h, g when only their product enters the model: the data
-    inform h·g, neither alone, and any CRB of h or g would be a number of rounding errors)."""
+    inform h·g, neither alone, and any CRB of h or g would be a number of rounding errors).
+
+    ``ident``: the objective's identifiability matrix (:meth:`Objective.identifiability`),
+    positive semi-definite and singular exactly along the directions the data do not
+    inform; then the parameters both C and it inform by that rule. An exact Hessian needs
+    one: off the exact optimum its gradient term makes it regular along such a direction."""
+    ok = _null_free(C)
+    return ok if ident is None else ok & _null_free(ident)
+
+
+def _rows(C, ident=None):
+    """Parameters with a row of C — and of the identifiability matrix, where given — not
+    (numerically) zero: those without are not informed at all, not only together."""
+    ok = _nonzero_rows(C)
+    return ok if ident is None else ok & _nonzero_rows(ident)
+
+
+def _null_free(C):
+    """:func:`informed` for one matrix."""
     ok = _nonzero_rows(C)
     idx = np.flatnonzero(ok)
     d = np.diag(C)[idx]
@@ -72,64 +92,131 @@ def informed(C):
     return ok
 
 
-def optimality(C, g, held=None):
+def _null_directions(C, idx):
+    """The eigenvectors of the unit-diagonal D^-½ C D^-½ over the parameters idx whose
+    eigenvalue is below NULL_DIRECTION × the largest in magnitude, mapped back to θ
+    (D^-½ v); none where the diagonal is not positive there."""
+    d = np.diag(C)[idx]
+    if not np.all(d > 0):
+        return np.zeros((idx.size, 0))
+    S = C[np.ix_(idx, idx)] / np.sqrt(np.outer(d, d))
+    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    return V[:, np.abs(w) < NULL_DIRECTION * np.max(np.abs(w))] / np.sqrt(d)[:, None]
+
+
+def _informed_space(C, sel, ident=None):
+    """(idx, d, S, W) over the parameters ``sel``: their indices, d = diag C, the
+    unit-diagonal S = D^-½ C D^-½, and an orthonormal basis W (columns) of the directions
+    of S that C and the identifiability matrix ``ident`` both inform — the orthogonal
+    complement of their null directions (:func:`_null_directions`, of C and of ident
+    over the same parameters, in S's coordinates D^½ v). None where d is not positive."""
+    idx = np.flatnonzero(sel)
+    d = np.diag(C)[idx]
+    if not np.all(d > 0):
+        return None
+    S = C[np.ix_(idx, idx)] / np.sqrt(np.outer(d, d))
+    S = 0.5 * (S + S.T)
+    null = [_null_directions(C, idx)] + ([] if ident is None else
+                                         [_null_directions(ident, idx)])
+    N = np.concatenate(null, axis=1) * np.sqrt(d)[:, None]
+    if N.shape[1] == 0:
+        return idx, d, S, np.eye(idx.size)
+    U, sv, _ = np.linalg.svd(N / np.linalg.norm(N, axis=0), full_matrices=True)
+    rank = int(np.sum(sv > 1e-8 * sv[0]))
+    return idx, d, S, U[:, rank:]
+
+
+def _informed_inverse(C, sel, ident=None):
+    """C⁺ over the parameters ``sel``: C's inverse on the directions it and ``ident``
+    inform (:func:`_informed_space`), D^-½ W (WᵀSW)⁻¹ Wᵀ D^-½, zero along the others — the
+    covariance of every estimable combination, so a parameter informed alone keeps its
+    uncertainty through its correlation with a combination informed only together (not
+    the smaller C[ok, ok]⁻¹ that holds those parameters fixed). LinAlgError where C is not
+    positive definite on those directions."""
+    space = _informed_space(C, sel, ident)
+    if space is None:
+        raise LinAlgError("curvature with a non-positive diagonal")
+    idx, d, S, W = space
+    Sp = W @ spd_solve(W.T @ S @ W, W.T)
+    return idx, 0.5 * (Sp + Sp.T) / np.sqrt(np.outer(d, d))
+
+
+def optimality(C, g, held=None, ident=None):
     """The first-order test at a point, in CRB units: with Δ = C⁻¹g (the remaining Newton
     step) and σ = sqrt(diag C⁻¹) (the CRB), returns (crb, max_i |Δ_i|/σ_i, positive
-    definite). Parameters on which C has no information get σ = inf and do not count;
-    parameters ``held`` on a bound that the gradient pushes against (the KKT condition
-    holds there) are left out of the step: Δ is the free parameters' Newton step given
-    them. (inf…, inf, False) when C restricted to the others is not positive definite."""
+    definite). Parameters on which C has no information (:func:`informed`, with the
+    identifiability matrix ``ident`` where given) get σ = inf and do not count; where some
+    are informed only together, C⁻¹ is C's inverse on the directions it informs
+    (:func:`_informed_inverse`) and the combinations' own steps count as well
+    (:func:`_informed_directions_step`). Parameters ``held`` on a bound that the gradient
+    pushes against (the KKT condition holds there) are left out of the step: Δ is the free
+    parameters' Newton step given them. (inf…, inf, False) when C restricted to the others
+    is not positive definite."""
     size = g.size
     crb = np.full(size, math.inf)
     if C is None or not np.all(np.isfinite(C)) or not np.all(np.isfinite(g)):
         return crb, math.inf, False
-    ok = informed(C)
+    ok = informed(C, ident)
     if not ok.any():
         return crb, math.inf, False
-    try:
-        Ci = spd_inverse(C[np.ix_(ok, ok)])
-    except LinAlgError:
-        return crb, math.inf, False
-    sigma = np.sqrt(np.clip(np.diag(Ci), 1e-300, None))
-    crb[ok] = sigma
     held = np.zeros(size, bool) if held is None else held
     free = ok & ~held
-    opt = 0.0
-    if free.any():
-        step = spd_solve(C[np.ix_(free, free)], g[free])
-        opt = float(np.max(np.abs(step) / crb[free]))
-    together = _nonzero_rows(C) & ~ok & ~held
-    if together.any():      # parameters informed only in combination: test those directions
-        opt = max(opt, _informed_directions_step(C, g, together | free))
+    rows = _rows(C, ident)
+    together = rows & ~ok
+    step = np.zeros(size)
+    try:
+        if not together.any():
+            crb[ok] = np.sqrt(np.clip(np.diag(spd_inverse(C[np.ix_(ok, ok)])), 1e-300, None))
+            if free.any():
+                step[free] = spd_solve(C[np.ix_(free, free)], g[free])
+        else:
+            idx, Ci = _informed_inverse(C, rows, ident)
+            crb[idx] = np.sqrt(np.clip(np.diag(Ci), 1e-300, None))
+            crb[~ok] = math.inf
+            if free.any():
+                idx, Ci = _informed_inverse(C, rows & ~held, ident)
+                step[idx] = Ci @ g[idx]
+    except LinAlgError:
+        return np.full(size, math.inf), math.inf, False
+    opt = float(np.max(np.abs(step[free]) / crb[free], initial=0.0))
+    if (together & ~held).any():    # informed only in combination: test those directions
+        opt = max(opt, _informed_directions_step(C, g, rows & ~held, ident))
     return crb, opt, True
 
 
-def _informed_directions_step(C, g, sel):
+def _informed_directions_step(C, g, sel, ident=None):
     """The remaining Newton step along every direction C informs among the parameters
-    ``sel``, in that direction's own CRB: max_k |v_kᵀg̃|/sqrt(λ_k) over the eigenpairs of the
-    unit-diagonal D^-½ C D^-½ (g̃ = D^-½ g) with λ_k above NULL_DIRECTION × the largest —
-    where single parameters have no CRB (informed only together), the combination they are
+    ``sel``, in that direction's own CRB: max_k |u_kᵀg̃|/sqrt(λ_k) over the eigenpairs of
+    WᵀSW, u_k = W q_k (S = D^-½ C D^-½, g̃ = D^-½ g, W the directions C and ``ident``
+    inform, :func:`_informed_space`) with λ_k above NULL_DIRECTION × the largest — where
+    single parameters have no CRB (informed only together), the combination they are
     informed in must still be at its optimum."""
-    idx = np.flatnonzero(sel)
-    d = np.diag(C)[idx]
-    if not np.all(d > 0):
+    space = _informed_space(C, sel, ident)
+    if space is None:
         return math.inf
-    S = C[np.ix_(idx, idx)] / np.sqrt(np.outer(d, d))
-    w, V = np.linalg.eigh(0.5 * (S + S.T))
-    keep = w > NULL_DIRECTION * np.max(np.abs(w))
-    return float(np.max(np.abs(V[:, keep].T @ (g[idx] / np.sqrt(d))) / np.sqrt(w[keep]),
-                        initial=0.0))
+    idx, d, S, W = space
+    w, Q = np.linalg.eigh(W.T @ S @ W)
+    keep = w > NULL_DIRECTION * np.max(np.abs(w), initial=0.0)
+    return float(np.max(np.abs((W @ Q[:, keep]).T @ (g[idx] / np.sqrt(d)))
+                        / np.sqrt(w[keep]), initial=0.0))
 
 
-def covariance(C):
-    """C⁻¹ on the parameters C informs (NaN rows and columns for the others); None when C
-    is missing or not positive definite there. The estimates' covariance behind the CRBs."""
+def covariance(C, ident=None):
+    """C⁻¹ on the parameters C informs (:func:`informed`; C's inverse on the directions it
+    informs where some are informed only together, :func:`_informed_inverse`; NaN rows
+    and columns for the others); None when C is missing or not positive definite there.
+    The estimates' covariance behind the CRBs."""
     if C is None or not np.all(np.isfinite(C)):
         return None
-    ok = informed(C)
+    ok, rows = informed(C, ident), _rows(C, ident)
     out = np.full(C.shape, np.nan)
     try:
-        out[np.ix_(ok, ok)] = spd_inverse(C[np.ix_(ok, ok)])
+        if (rows & ~ok).any():
+            idx, Ci = _informed_inverse(C, rows, ident)
+            out[np.ix_(idx, idx)] = Ci
+            out[~ok, :] = out[:, ~ok] = np.nan
+        else:
+            out[np.ix_(ok, ok)] = spd_inverse(C[np.ix_(ok, ok)])
     except LinAlgError:
         return None
     return out
@@ -140,12 +227,13 @@ def held_at_bounds(x, g, lo, hi):
     return ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
 
 
-def verdict(C, g, names, label, held=None):
-    """(crb, optimality, converged-at-optimum, message) of the answer (docs/methods.md)."""
-    crb, opt, pd = optimality(C, g, held)
+def verdict(C, g, names, label, held=None, ident=None):
+    """(crb, optimality, converged-at-optimum, message) of the answer (docs/methods.md);
+    ``ident`` the identifiability matrix (:func:`informed`)."""
+    crb, opt, pd = optimality(C, g, held, ident)
     if not pd:
         return crb, opt, False, f"{label} not positive definite at the answer: not a minimum"
-    ok, rows = informed(C), _nonzero_rows(C)
+    ok, rows = informed(C, ident), _rows(C, ident)
     none = [n for n, i, r in zip(names, ok, rows) if not i and not r]
     combo = [n for n, i, r in zip(names, ok, rows) if not i and r]
     note = ("; no information on " + ", ".join(none) + ": CRB null") if none else ""
@@ -157,13 +245,14 @@ def verdict(C, g, names, label, held=None):
     return crb, opt, False, f"not optimal: remaining Newton step {opt:.2g} CRB{note}"
 
 
-def judge(converged, message, C, g, names, label, stop, held=None):
+def judge(converged, message, C, g, names, label, stop, held=None, ident=None):
     """The answer's verdict for a run that stopped with (converged, message): the CRB and
-    optimality from curvature C; converged needs the first-order test (:func:`verdict`) as
-    well as the stopping rule, whichever rule stopped the run (``stop="paper"`` only decides
-    when the iterations end: J unchanged in four digits short of the optimum is not
-    converged). Returns (converged, message, crb, optimality)."""
-    crb, opt, optimal, said = verdict(C, g, names, label, held)
+    optimality from curvature C (the parameters informed by :func:`informed`, with the
+    identifiability matrix ``ident`` where given); converged needs the first-order test
+    (:func:`verdict`) as well as the stopping rule, whichever rule stopped the run
+    (``stop="paper"`` only decides when the iterations end: J unchanged in four digits short
+    of the optimum is not converged). Returns (converged, message, crb, optimality)."""
+    crb, opt, optimal, said = verdict(C, g, names, label, held, ident)
     if stop == "optimal" and converged and optimal:
         return True, said, crb, opt
     if optimal and not converged:   # "optimal: …" beside converged = false would contradict it
@@ -280,6 +369,20 @@ class Objective:
         """The gradient of the cost whose curvature :meth:`final_curvature` is (default: the
         point's): the judge's Newton step is final_curvature⁻¹ · final_gradient."""
         return point.gradient
+
+    answer_likely = False   # set by the Gauss–Newton driver before each evaluate(): the run
+                            # likely ends at that point (see identifiability)
+
+    def identifiability(self, point):
+        """A positive semi-definite matrix singular exactly along the directions of x the
+        data do not inform (parameters informed only together), from which the judge reads
+        which parameters get a CRB (:func:`informed`) at the answer ``point``; None (the
+        default): the judging curvature itself, right for an information or Gauss–Newton
+        matrix. An exact Hessian needs one: off the exact optimum its gradient term makes
+        it regular along such directions. Passes made here count as ``*_hessian``; an
+        objective that computes it more cheaply with the curvature may do so in the
+        evaluation made while :attr:`answer_likely` is set."""
+        return None
 
     # -- Gauss–Newton hooks (defaults: d = −M⁻¹g inside the bounds) -------------------
     def direction(self, point, lo, hi):
@@ -408,6 +511,9 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
     if d is None or not np.all(np.isfinite(d)):
         return Run(point, point.x, False, 0, trace, "no step can be computed at the start "
                    "values (curvature not finite)", gradient_passes)
+    # the remaining Newton step (CRB) at the point and at the one before
+    now, before = optimality(point.curvature, point.gradient,
+                             held_at_bounds(point.x, point.gradient, lo, hi))[1], math.inf
     while it < max_iter:
         predicted = objective.predicted(point, d)
         alpha = min(1.0, max_step(point.x[:p], d[:p], lo[:p], hi[:p]))
@@ -431,6 +537,7 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             message = ("no lower cost along the Gauss–Newton step, which predicts no "
                        "further decrease" if converged else "step halving found no lower cost")
             break
+        objective.answer_likely = likely_last(now, before)
         try:
             new = objective.evaluate(trial)
         except (ObjectiveError,) + NUMERICAL_FAILURES as exc:
@@ -443,16 +550,16 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
             point, message = new, "no step can be computed (curvature not finite)"
             break
         trace.append(Iteration(it, new.cost, new.x[:p].copy(), new.gradient[:p].copy()))
-        done = stop != "optimal" or optimality(
-            new.curvature, new.gradient, held_at_bounds(new.x, new.gradient, lo, hi))[1] \
-            <= OPTIMAL_STEP
+        before, now = now, optimality(new.curvature, new.gradient,
+                                      held_at_bounds(new.x, new.gradient, lo, hi))[1]
+        done = stop != "optimal" or now <= OPTIMAL_STEP
         if done and stop == "optimal" and objective.final_steps:
             final, final_point = objective.final_curvature(new), new
             _, still, definite = optimality(final, new.gradient,
                                             held_at_bounds(new.x, new.gradient, lo, hi))
             if definite and still > OPTIMAL_STEP:
                 # the judge's (exact) curvature says not yet: one more step with it
-                new.curvature, done, final = final, False, None
+                new.curvature, done, final, now = final, False, None, still
                 d_new = safely(objective.direction, new, lo, hi)
                 if d_new is None or not np.all(np.isfinite(d_new)):
                     point, message = new, "no step can be computed (curvature not finite)"
@@ -464,16 +571,29 @@ def gauss_newton(objective, max_iter, tol, stop="paper"):
         if done:
             converged, message = True, stop_message(tol)
             break
+    objective.answer_likely = False
     if converged and not np.all(np.isfinite(point.x)):
         converged, message = False, "non-finite estimates"
     if final is None or final_point is not point:
         final = objective.final_curvature(point)
     g_final = objective.final_gradient(point)
+    with hessian_passes(problem):
+        ident = safely(objective.identifiability, point)
     converged, message, crb, opt = judge(converged, message, final, g_final, objective.names,
                                          objective.curvature_label or "curvature", stop,
-                                         held_at_bounds(point.x, g_final, lo, hi))
+                                         held_at_bounds(point.x, g_final, lo, hi), ident)
     return Run(point, point.x, converged, it, trace, message, gradient_passes, crb,
-               optimality=opt, covariance=covariance(final))
+               optimality=opt, covariance=covariance(final, ident))
+
+
+def likely_last(now, before):
+    """Whether the Gauss–Newton driver's next point likely ends the run: the remaining
+    Newton step ``now`` (CRB), shrunk once more by its last contraction now/before (1 where
+    it grew or is the first), is within LIKELY_LAST × OPTIMAL_STEP. Only a matter of cost
+    (:meth:`Objective.identifiability`): a wrong guess costs the objective a little in
+    that evaluation, a missed one a pass at the answer."""
+    shrink = min(now / before, 1.0) if 0 < before < math.inf else 1.0
+    return bool(now * shrink <= LIKELY_LAST * OPTIMAL_STEP)
 
 
 @contextmanager
@@ -597,12 +717,21 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
                       else OPTIMAL_TOL, bounds=bounds, H0=H0, cost_floor=objective.cost_floor,
                       iteration=entry)
     trace, iterations, updates = list(qn.trace), qn.iterations, qn.updates
-    hess, exact = None, None
+    hess, exact, ident = None, None, None
     started = qn.gradient is not None   # no gradient: the cost failed at the start values
+
+    def judged_at(theta):   # the exact Hessian at θ and the identifiability matrix there
+        hess = exact_hessian(theta)
+        with hessian_passes(problem):
+            ident = safely(objective.identifiability,
+                           last.get(theta.tobytes()) or Point(theta, qn.cost, qn.gradient))
+        return hess, ident
+
     if started and (stop == "optimal" or crb == "hessian"):
-        hess = exact_hessian(qn.theta)
+        hess, ident = judged_at(qn.theta)
     for _ in range(POLISH_ROUNDS if stop == "optimal" and started else 0):
-        opt = optimality(hess, qn.gradient, held_at_bounds(qn.theta, qn.gradient, *bounds))[1]
+        opt = optimality(hess, qn.gradient, held_at_bounds(qn.theta, qn.gradient, *bounds),
+                         ident)[1]
         if opt <= OPTIMAL_STEP or iterations >= max_iter or not np.all(np.isfinite(hess)):
             break   # optimal, out of iterations, or no Hessian to restart from
         qn = quasi_newton(evaluate, qn.theta, max_iter - iterations, tol or OPTIMAL_TOL,
@@ -611,14 +740,14 @@ def quasi_newton_run(objective, max_iter, tol, crb="bfgs", initial_hessian="iden
                   for t in qn.trace[1:]]
         iterations += qn.iterations
         updates += qn.updates
-        hess = exact_hessian(qn.theta)
+        hess, ident = judged_at(qn.theta)
     point = last.get(qn.theta.tobytes()) or safely(objective.evaluate, qn.theta)
     message, converged, opt = qn.message, qn.converged, math.nan
     if hess is not None:
         converged, message, exact, opt = judge(
             converged, message, hess, qn.gradient, objective.names, "Hessian", stop,
-            held_at_bounds(qn.theta, qn.gradient, *bounds))
-    cov = covariance(hess) if crb != "bfgs" else None
+            held_at_bounds(qn.theta, qn.gradient, *bounds), ident)
+    cov = covariance(hess, ident) if crb != "bfgs" else None
     if hess is None and started:
         message += ("; optimality not checked (stop=paper with crb=bfgs computes no exact "
                     "curvature: converged means the paper's rule only)")

@@ -72,6 +72,10 @@ def test_parameters_identifiable_only_together_get_a_null_crb(tmp_path, capsys):
                         "g = { initial = 0.6 }")
     model = tmp_path / "hg.toml"
     model.write_text(text)
+    # the oracle for a's CRB: the same model with the combination c = h·g as one parameter
+    c_model = tmp_path / "c.toml"
+    c_model.write_text(text.replace('H = [["h*g"]]', 'H = [["c"]]').replace(
+        "h = { initial = 0.5 }\ng = { initial = 0.6 }", "c = { initial = 0.3 }"))
     for method in ("smoothing-ml", "filter-error-ml"):
         assert main(["identify", str(model), str(root / "doublet.csv"), "--method",
                      method]) == 0
@@ -79,6 +83,47 @@ def test_parameters_identifiable_only_together_get_a_null_crb(tmp_path, capsys):
         crb = {k: v["crb"] for k, v in doc["parameters"].items()}
         assert crb["h"] is None and crb["g"] is None and crb["a"] > 0, (method, crb)
         assert "no information on h, g alone" in doc["message"] and doc["converged"]
+        assert main(["identify", str(c_model), str(root / "doublet.csv"), "--method",
+                     method]) == 0
+        ref = json.loads(capsys.readouterr().out)["parameters"]["a"]["crb"]
+        # a's CRB is the marginal over c (C's inverse on the informed directions), not
+        # the 12 % smaller 1/sqrt(C_aa) with h and g held fixed
+        assert crb["a"] == pytest.approx(ref, rel=1e-5), (method, crb["a"], ref)
+
+
+def test_parameters_informed_only_together_leave_the_others_their_marginal_crb():
+    """C = JᵀJ, J = [[1, 0.6, 0.5], [0, 0.6, 0.5]]: the data inform a and c = 0.6h + 0.5g,
+    not h or g alone. In (a, c) the information is [[1, 1], [1, 2]], whose inverse gives
+    a the variance 2 (by hand) — the CRB sqrt(2), correlated with c; a's row of C alone,
+    1/sqrt(C_aa) = 1, would be its CRB with c known."""
+    from idbench.driver import covariance, optimality
+    J = np.array([[1.0, 0.6, 0.5], [0.0, 0.6, 0.5]])
+    C = J.T @ J
+    crb, opt, pd = optimality(C, np.zeros(3))
+    assert pd and opt == 0.0 and np.isinf(crb[1]) and np.isinf(crb[2])
+    assert crb[0] == pytest.approx(np.sqrt(2.0), rel=1e-12)
+    cov = covariance(C)
+    assert cov[0, 0] == pytest.approx(2.0, rel=1e-12) and np.isnan(cov[1:]).all()
+
+
+def test_an_identifiability_matrix_decides_where_the_curvature_is_regular():
+    """An exact Hessian off the exact optimum: C = JᵀJ + E (J as above, E = 1e-7·diag(0, 1,
+    1), a gradient term) is regular, its unit-diagonal eigenvalue ratio 1e-7 above
+    NULL_DIRECTION: by itself it informs h and g. With the Gauss–Newton matrix JᵀJ as the
+    identifiability matrix, h and g get no CRB and are named, and a the CRB sqrt(2) of
+    the previous test (to O(1e-7))."""
+    from idbench.driver import informed, verdict
+    J = np.array([[1.0, 0.6, 0.5], [0.0, 0.6, 0.5]])
+    GN = J.T @ J
+    C = GN + 1e-7 * np.diag([0.0, 1.0, 1.0])
+    assert informed(C).all()
+    crb, opt, ok, said = verdict(C, np.zeros(3), ("a", "h", "g"), "Hessian", ident=GN)
+    assert ok and np.isinf(crb[1]) and np.isinf(crb[2]), said
+    assert crb[0] == pytest.approx(np.sqrt(2.0), rel=1e-6)
+    assert "no information on h, g alone" in said
+    # a step along the informed combination c still counts (in c's own CRB)
+    assert verdict(C, J.T @ np.array([0.0, 0.5]), ("a", "h", "g"), "Hessian",
+                   ident=GN)[1] > 0.1
 
 
 def test_a_combination_informed_only_together_must_still_be_at_its_optimum():

@@ -16,6 +16,8 @@ the envelope theorem (paper eq. 7), the gradient for every parameter at once.
 Passes: ``smoother`` += 1 per maneuver per evaluation; a Newton evaluation adds one
 ``tangent`` pass per maneuver; passes made for a CRB or H_0 count as ``*_hessian``.
 """
+from dataclasses import replace
+
 import numpy as np
 
 from idbench.driver import (J_STAR_NO_NOISE, Objective, ObjectiveError, Point,
@@ -51,17 +53,21 @@ def cost_and_gradient(problem, theta, steady=False, keep=None, kind="smoother"):
     return J, grad
 
 
-def newton_curvature(problem, theta, steady=False):
+def newton_curvature(problem, theta, steady=False, gauss_newton=False):
     """(curvature, matrix) at θ for a Newton step: the tangent pass's exact columns without
     the model matrices' second derivatives (:func:`idbench.tangent.problem_hessian`,
-    ``second=False``), and as the matrix that Hessian where it is positive definite, else
-    the Gauss–Newton matrix (a second sweep with its p columns only)."""
+    ``second=False``; with its Gauss–Newton columns in the same sweep where
+    ``gauss_newton``), and as the matrix that Hessian where it is positive definite, else
+    the Gauss–Newton matrix (from a second sweep with its p columns only where the first
+    had none)."""
     from idbench.linalg import positive_definite
     from idbench.tangent import problem_hessian
-    cv = problem_hessian(problem, theta, steady, gauss_newton=False, second=False)
+    cv = problem_hessian(problem, theta, steady, gauss_newton=gauss_newton, second=False)
     matrix = cv.hessian
     if not positive_definite(matrix):
-        matrix = gauss_newton_matrix(problem, theta, steady)
+        if cv.gauss_newton is None:
+            cv = replace(cv, gauss_newton=gauss_newton_matrix(problem, theta, steady))
+        matrix = cv.gauss_newton
     return cv, matrix
 
 
@@ -88,6 +94,7 @@ class SmoothingObjective(Objective):
         newton = options.get("optimizer", "newton") == "newton"
         self.driver = "gauss-newton" if newton else "quasi-newton"
         self.curvature = "hessian" if newton else "none"
+        self._gauss_newton = None     # (θ as bytes, J_redᵀJ_red there): the latest sweep's
 
     def trial(self, x):
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
@@ -103,21 +110,44 @@ class SmoothingObjective(Objective):
         parameters in one batch: a sixth of a Hessian's cost on BO-105, 11 of 63 ms, and
         0.15 % of its norm), which
         :meth:`final_curvature` adds once at the answer — or, where that is not positive
-        definite, the Gauss–Newton matrix (a second sweep with its p columns only)."""
+        definite, the Gauss–Newton matrix (a second sweep with its p columns only). Where
+        the driver expects the run to end here (``answer_likely``) the sweep carries the
+        Gauss–Newton columns too, for :meth:`identifiability`."""
         if self.curvature == "none" or not curvature:
             return self.trial(x)
         x = np.asarray(x.x if isinstance(x, Point) else x, dtype=float)
-        cv, matrix = newton_curvature(self.problem, x, self.steady)
+        cv, matrix = newton_curvature(self.problem, x, self.steady, self.answer_likely)
+        self._keep(x, cv)
         return Point(x, cv.cost, cv.grad, matrix, data=cv.initial_states + ((cv.hessian, cv.G),))
+
+    def _keep(self, x, cv):
+        if cv.gauss_newton is not None:
+            self._gauss_newton = (x.tobytes(), cv.gauss_newton)
 
     def hessian_guess(self, x):
         """H_0's curvature (``initial_hessian=tangent``): the Gauss–Newton matrix of J*."""
         return gauss_newton_matrix(self.problem, np.asarray(x, dtype=float), self.steady)
 
     def hessian(self, x):
+        """The exact Hessian of J_T, its Gauss–Newton columns in the same sweep (kept for
+        :meth:`identifiability`: the quasi-Newton driver judges where it asks for this)."""
         from idbench.tangent import problem_hessian
-        return problem_hessian(self.problem, np.asarray(x, dtype=float), self.steady,
-                               gauss_newton=False).hessian
+        x = np.asarray(x, dtype=float)
+        cv = problem_hessian(self.problem, x, self.steady)
+        self._keep(x, cv)
+        return cv.hessian
+
+    def identifiability(self, point):
+        """J_redᵀJ_red at the answer, the variable-projection Gauss–Newton matrix
+        (docs/methods.md §9): ½dθᵀJ_redᵀJ_red dθ is the least change of the residuals
+        ‖A(θ)s − b(θ)‖ to first order along dθ, the smoothed s free, so it is singular
+        exactly along directions the residuals do not see — where the exact Hessian,
+        off the exact optimum, has J*'s gradient term instead. From the sweep that gave
+        the curvature there when it carried those columns, else one more pass."""
+        x = np.asarray(point.x, dtype=float)
+        if self._gauss_newton is not None and self._gauss_newton[0] == x.tobytes():
+            return self._gauss_newton[1]
+        return gauss_newton_matrix(self.problem, x, self.steady)
 
     def final_curvature(self, point):
         """The exact Hessian judges the answer: the point's, completed by the second

@@ -26,9 +26,13 @@ of 0.2): its CRBs were off by a factor up to 2 and its Hessian at the exact opti
 positive definite. Its complex step is unavailable (θ → Φ, Γu, … is real here) and its
 Harvey information (cov_type='oim') fails on missing measurements. ``crb=opg``: the CRB
 from statsmodels' outer product of gradients, the maneuvers' information summed (the
-verdict still from the Hessian). Passes: ``filter`` += 1 per loglike call; one cost and
+verdict still from the Hessian). Which parameters get a CRB the judge decides with the
+outer product of the per-sample scores at the same steps (:meth:`StatsmodelsObjective.
+information`): a difference Hessian is not singular along a direction the data do not
+inform (its truncation and rounding errors, J's gradient term there), the per-sample
+scores are, sample by sample. Passes: ``filter`` += 1 per loglike call; one cost and
 gradient: p + 2 per maneuver (measured); the verdict 1 + 2p(p + 1) + 2·(2 to 8)p cost
-evaluations, counted as ``filter_hessian``.
+evaluations and 2p per-sample likelihoods per maneuver, counted as ``filter_hessian``.
 """
 from __future__ import annotations
 
@@ -81,7 +85,7 @@ def curvature_scales(cost, theta, f0):
 
 
 def differences(cost, theta):
-    """(∇J, ∇²J) at θ by central differences of ``cost`` with the steps of
+    """(∇J, ∇²J, h) at θ by central differences of ``cost`` with the steps h of
     :func:`curvature_scales` (a parameter without effect: zero row and column)."""
     theta = np.asarray(theta, dtype=float)
     p, f0 = theta.size, cost(theta)
@@ -98,7 +102,7 @@ def differences(cost, theta):
                 H[i, j] = H[j, i] = ((cost(theta + E[i] + E[j]) - cost(theta + E[i] - E[j])
                                       - cost(theta - E[i] + E[j]) + cost(theta - E[i] - E[j]))
                                      / (4.0 * h[i] * h[j]))
-    return g, H
+    return g, H, h
 
 
 def _counted(method, rejected=None):
@@ -217,6 +221,31 @@ class StatsmodelsObjective(Objective):
     def initial_states(self, point):
         return tuple(np.array(self.problem.x0bar, dtype=float) for _ in self.mods)
 
+    def information(self, theta, h):
+        """The outer product of the per-sample scores, Θ⁻¹ + Σ_j α_j Σ_t s_t s_tᵀ, s_t the
+        central differences of sample t's term of ln L_j with the steps h (0 for a
+        parameter with h = 0): singular exactly along the directions that no sample's
+        likelihood sees to first order — where the likelihood depends on θ only through
+        a combination, every s_tᵀv = 0 — the judge's identifiability matrix
+        (:func:`idbench.driver.informed`). None with fewer samples measured than 2p (its
+        rank is at most their number)."""
+        samples = sum(int(np.count_nonzero(np.isfinite(np.reshape(m.endog, (m.nobs, -1)))
+                                           .any(axis=1))) for m in self.mods)
+        if samples < 2 * theta.size:
+            return None
+
+        def terms(x):
+            return np.concatenate([math.sqrt(a) * np.asarray(m.loglikeobs(x), dtype=float)
+                                   for m, a in zip(self.mods, self.weights)])
+
+        E = np.diag(h)
+        rows = [(terms(theta + E[i]) - terms(theta - E[i])) / (2.0 * h[i]) if h[i] else None
+                for i in range(theta.size)]
+        width = next((r.size for r in rows if r is not None), 0)
+        S = np.array([np.zeros(width) if r is None else r for r in rows]).reshape(-1, width)
+        info = np.diag(np.asarray(self.problem.prior_weight, dtype=float)) + S @ S.T
+        return 0.5 * (info + info.T)
+
     def joint_covariance(self, theta, cov_type, cov_kwds):
         """(Σ_j α_j I_j + Θ⁻¹)⁻¹ with each maneuver's information from statsmodels."""
         info = np.diag(self.problem.prior_weight).astype(float)
@@ -307,7 +336,11 @@ class StatsmodelsML(Method):
                                                gradient_passes or sum(passes.values()) - before,
                                                np.full(p, math.inf), crb_method))
         with quiet(), hessian_passes(problem):      # the verdict: module docstring
-            g_end, H = differences(obj.cost, theta)
+            g_end, H, steps = differences(obj.cost, theta)
+            try:
+                ident = obj.information(theta, steps)
+            except FAILURES:
+                ident = None
         J_end = trace[-1].cost if np.array_equal(trace[-1].theta, theta) else obj.cost(theta)
         if np.array_equal(trace[-1].theta, theta):      # the answer replaces its own entry
             trace.pop()
@@ -316,10 +349,12 @@ class StatsmodelsML(Method):
             message += ("; the likelihood is not finite within the difference steps around "
                         "the answer: optimality and CRB unknown")
             H = np.full((p, p), np.nan)
+        if ident is not None and not np.all(np.isfinite(ident)):
+            ident = None
         converged, message, crb, opt = judge(converged, message, H, g_end, obj.names,
                                              "central-difference Hessian of statsmodels' "
-                                             "log-likelihood", options["stop"])
-        covariance_ = covariance(H)
+                                             "log-likelihood", options["stop"], ident=ident)
+        covariance_ = covariance(H, ident)
         if opg:         # the CRB from statsmodels' OPG, where the Hessian sees information
             ok = np.isfinite(crb) & np.all(np.isfinite(cov))
             crb = np.where(ok, np.sqrt(np.clip(np.diag(cov), 0.0, None)), np.inf)
