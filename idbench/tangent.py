@@ -54,7 +54,8 @@ from .expr import affine_form
 from .linalg import expm_frechet_many, positive_definite
 from .smoother import gradient_matrices, pattern_matrices, smooth
 
-CHUNK = 256                 # samples per block of matrix products
+CHUNK = 128                 # samples per block of matrix products (in cache: 128 beat 256 by
+                            # 15–25 % on BO-105 and the scalar model at 1e5, 64 lost on the latter)
 MANY_PATTERNS = 32          # more measurement patterns: Σ E R̃ Eᵀ by chunks, not by pattern
 MATS = ("Phi", "Gamma_u", "Gamma_w", "H", "D")
 
