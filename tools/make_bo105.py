@@ -179,7 +179,7 @@ inputs = {{ d_{c} = {{ design = "doublet", amplitude = 4.0, width = 20, start = 
 # BFGS stop when the remaining Newton step is below 1e-3 CRB (stop = "optimal").
 [bench]
 methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton", "filter-error-ml/adjoint"]
-repeats = 2
+repeats = 5
 seeds = 5
 validation_outputs = ["p_m", "q_m"]
 
