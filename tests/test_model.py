@@ -191,3 +191,15 @@ def test_simulate_outputs_follows_the_state_equation_sample_by_sample():
             x = Phi @ x + sys_.Gamma_u @ u[k] + (sys_.Gamma_w @ w[k] if noisy else 0.0)
         got = simulate_outputs(sys_, u, x0, np.random.default_rng(3) if noisy else None)
         np.testing.assert_allclose(got, expect, rtol=1e-12, atol=1e-12)
+
+
+def test_make_bo105_writes_the_shipped_scenario_exactly():
+    """tools/make_bo105.py is the BO-105 scenario's source (from the paper's Tables 2–3):
+    the shipped file must be what it writes, or a regeneration silently reverts edits."""
+    import importlib.util
+    root = Path(__file__).resolve().parent.parent
+    spec = importlib.util.spec_from_file_location("make_bo105", root / "tools" / "make_bo105.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    shipped = (root / "idbench" / "scenarios" / "bo105-3211.toml").read_text()
+    assert tool.scenario_text() == shipped

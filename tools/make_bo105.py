@@ -9,6 +9,9 @@ k_w on the velocity sensors and biases b_p, b_q on the roll and pitch rate gyros
 enters through the constant input channel ``one`` (a column of ones in every CSV).
 
     python tools/make_bo105.py      # rewrites scenarios/bo105-3211.toml
+
+Edit the scenario here, not in the file: tests/test_model.py checks that this script writes
+the shipped file exactly.
 """
 import csv
 from pathlib import Path
@@ -46,12 +49,12 @@ def noise_variant():
     pars = "\n".join(f"parameters.{k} = {{ initial = {NOISE_START * v!r}, true = {v!r}, "
                      "lower = 0.0 }" for k, v in zip(names, R_DIAG))
     return ("# noise-estimated: R's 11 variances estimated with the 58 parameters, from 4× "
-            "their truth;\n# H_0 from the Hessian at the start (its diagonal where it is "
-            "indefinite): from H_0 = I the\n# variances, 1e4 times smaller than the "
-            "derivatives, barely move.\n"
+            "their truth;\n# smoothing-ml's default H_0 (the Gauss–Newton matrix of J*, the "
+            "variances' columns by\n# differences): from H_0 = I the variances, 1e4 times "
+            "smaller than the derivatives, barely\n# move.\n"
             "[variants.noise-estimated]\n"
             'bench.methods = ["smoothing-ml", "filter-error-ml/adjoint"]\n'
-            'bench.options.smoothing-ml = { initial_hessian = "differences", max_iter = 300 }\n'
+            'bench.options.smoothing-ml = { max_iter = 300 }\n'
             'bench.options."filter-error-ml/adjoint" = { gradient = "adjoint", max_iter = 300 }\n'
             "noise.R = { diag = [" + ", ".join(f'"{k}"' for k in names) + "] }\n" + pars)
 
@@ -59,7 +62,8 @@ def noise_variant():
 NOISE_VARIANT = noise_variant()
 
 
-def main():
+def scenario_text():
+    """The scenario file's text (what main writes)."""
     rows = {r["derivative"]: r for r in csv.DictReader(open(ROOT / "idbench" / "reference" /
                                                             "bo105_derivatives.csv"))}
     free = {k: r for k, r in rows.items() if r["assumed_zero"] == "false"}
@@ -173,20 +177,21 @@ inputs = {{ d_{c} = {{ design = "doublet", amplitude = 4.0, width = 20, start = 
 # What `idbench bench bo105-3211` runs. ML keeps the initial states at x̄0 = 0 in x0-fixed
 # (the paper's 11 % comparison) and estimates them (48 more parameters) in x0-estimated;
 # smoothing-id estimates them through the smoother in both. smoothing-id is the paper's
-# BFGS (from the inverse Hessian at the start: 58 parameters), smoothing-id/newton the
+# BFGS (from H_0 = the inverse Gauss–Newton matrix of J* at the start, tangent pass:
+# 58 parameters), smoothing-id/newton the
 # Newton variant (exact Hessian from the tangent pass); filter-error-ml is the paper's ML
 # (sensitivities), filter-error-ml/adjoint ML with its adjoint gradient; all but the paper's
 # BFGS stop when the remaining Newton step is below 1e-3 CRB (stop = "optimal").
 [bench]
 methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton", "filter-error-ml/adjoint"]
-repeats = 5
+repeats = 5               # timed repeats per method (2 left the totals ±30 %)
 seeds = 5
 validation_outputs = ["p_m", "q_m"]
 
 [bench.options.smoothing-id]
 steady_state = true
 optimizer = "bfgs"
-initial_hessian = "differences"
+initial_hessian = "tangent"
 crb = "hessian"
 stop = "paper"
 tol = 1e-8
@@ -203,10 +208,18 @@ gradient = "sensitivity"
 stop = "optimal"
 max_iter = 50
 
-[bench.options."filter-error-ml/adjoint"]   # ML at its best: adjoint gradient, quasi-Newton
+# ML at its best: adjoint gradient, quasi-Newton; the options of filter-error-ml above apply
+# to this label too (steady filter from x̄0, as the paper's ML), written out here
+[bench.options."filter-error-ml/adjoint"]
+steady_state = true
 gradient = "adjoint"
 
+# x0-fixed also runs smoothing-ml (the exact likelihood from the smoothing pass, its default
+# options: BFGS from the Gauss–Newton matrix of J*, CRB by central differences of the exact
+# gradient), the sound method built on the paper's pass, beside ML.
 [variants.x0-fixed]
+bench.methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton",
+                 "filter-error-ml/adjoint", "smoothing-ml"]
 
 [variants.x0-estimated.bench.options.filter-error-ml]
 estimate_initial_state = true
@@ -241,7 +254,11 @@ reference = "bo105_modes.csv"
 column = "smoothing"
 label = "paper Smoothing"
 '''
-    (ROOT / "idbench" / "scenarios" / "bo105-3211.toml").write_text(text)
+    return text
+
+
+def main():
+    (ROOT / "idbench" / "scenarios" / "bo105-3211.toml").write_text(scenario_text())
 
 
 if __name__ == "__main__":
