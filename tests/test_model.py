@@ -201,5 +201,14 @@ def test_make_bo105_writes_the_shipped_scenario_exactly():
     spec = importlib.util.spec_from_file_location("make_bo105", root / "tools" / "make_bo105.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
-    shipped = (root / "idbench" / "scenarios" / "bo105-3211.toml").read_text()
+    path = root / "idbench" / "scenarios" / "bo105-3211.toml"
+    shipped = path.read_text()
     assert tool.scenario_text() == shipped
+    # --check compares and writes nothing; a differing file is exit 1 (here: a patched text)
+    before = path.stat().st_mtime_ns
+    assert tool.main(["--check"]) == 0
+    tool.scenario_text = lambda: shipped + "# edited\n"
+    assert tool.main(["--check"]) == 1
+    with pytest.raises(SystemExit):
+        tool.main(["--help"])
+    assert path.stat().st_mtime_ns == before and path.read_text() == shipped

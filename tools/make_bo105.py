@@ -8,12 +8,15 @@ column (a realistic prior model). Measurement errors are parameters: scale facto
 k_w on the velocity sensors and biases b_p, b_q on the roll and pitch rate gyros; a bias
 enters through the constant input channel ``one`` (a column of ones in every CSV).
 
-    python tools/make_bo105.py      # rewrites scenarios/bo105-3211.toml
+    python tools/make_bo105.py           # rewrites idbench/scenarios/bo105-3211.toml
+    python tools/make_bo105.py --check   # exit 1 if the shipped file differs, write nothing
 
 Edit the scenario here, not in the file: tests/test_model.py checks that this script writes
 the shipped file exactly.
 """
+import argparse
 import csv
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -257,9 +260,19 @@ label = "paper Smoothing"
     return text
 
 
-def main():
-    (ROOT / "idbench" / "scenarios" / "bo105-3211.toml").write_text(scenario_text())
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true",
+                        help="compare with the shipped file instead of writing it")
+    args = parser.parse_args(argv)
+    shipped = ROOT / "idbench" / "scenarios" / "bo105-3211.toml"
+    if args.check:
+        same = shipped.read_text() == scenario_text()
+        print(f"{shipped.relative_to(ROOT)}: {'up to date' if same else 'differs from the script'}")
+        return 0 if same else 1
+    shipped.write_text(scenario_text())
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
