@@ -64,8 +64,9 @@ IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
 P_STUDY = ("smoothing-ml-steady-p2", "smoothing-ml-steady-noise")   # BO-105 only
 JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
 JAX_MEMORY_LIMIT = 4e9     # B: a JAX row whose XLA buffers would exceed this is extrapolated
-JAX_MIN_N = 10000          # JAX rows from this N on: XLA compiles per record length (~20 s
+JAX_MIN_N = 100000         # JAX rows from this N on: XLA compiles per record length (~25 s
                            # for the three rows), and its goals concern N ≥ 1e5
+JAX_MIN_N_QUICK = 10000    # --quick (N = 1e4 only) still shows them
 JAX_UNTIMED_MAX_N = 100000  # the first JAX size is compiled without a prediction up to this N
 SIZES = (1000, 10000, 100000, 1000000)
 QUICK_SIZES = (10000,)
@@ -467,7 +468,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
     """perf.csv rows (PERF_COLUMNS order) and the peak flop/s used for them."""
     peak = peak or peak_flops(PEAK_N_QUICK if quick else PEAK_N)
     single = budget or (10.0 if quick else 20.0)    # s, longest single call measured
-    total = 1.5 if quick else 4.0                    # s, per implementation and size
+    total = 1.5 if quick else 3.0                    # s, per implementation and size
     R = 3 if quick else 5
     rows = []
     for label, model, record, others in _workloads():
@@ -484,7 +485,8 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
             man = record(N)
             calls = _calls(model, man, others)
             jax_info = {}
-            if use_jax and N >= JAX_MIN_N:       # a label not yet timed: compiled up to
+            jax_from = JAX_MIN_N_QUICK if quick else JAX_MIN_N
+            if use_jax and N >= jax_from:        # a label not yet timed: compiled up to
                 peer_calls, jax_info, first = _jax_calls(model, man, calls, {   # 1e5
                     k: pred[k] * N <= single if k in pred else N <= JAX_UNTIMED_MAX_N
                     for k in JAX_IMPLEMENTATIONS})

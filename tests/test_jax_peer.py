@@ -129,7 +129,7 @@ def _small_study(monkeypatch):
 
 def test_perf_rows_with_jax(monkeypatch):
     pytest.importorskip("jax")
-    monkeypatch.setattr(perf, "JAX_MIN_N", N)      # the JAX rows start at this short record
+    monkeypatch.setattr(perf, "JAX_MIN_N_QUICK", N)      # the JAX rows start at this short record
     rows, md = _small_study(monkeypatch)
     got = {r[0]: dict(zip(perf.PERF_COLUMNS, r)) for r in rows}
     assert set(perf.JAX_IMPLEMENTATIONS) <= set(got)
@@ -152,10 +152,10 @@ def test_without_jax_the_study_says_so(monkeypatch):
 
 
 def test_no_jax_rows_below_their_first_record_length(monkeypatch):
-    """XLA compiles per record length: below JAX_MIN_N the study compiles no JAX row and
-    writes none (nor an extrapolated one)."""
+    """XLA compiles per record length: below JAX_MIN_N (JAX_MIN_N_QUICK in --quick) the
+    study compiles no JAX row and writes none (nor an extrapolated one)."""
     pytest.importorskip("jax")
-    monkeypatch.setattr(perf, "JAX_MIN_N", N + 1)
+    monkeypatch.setattr(perf, "JAX_MIN_N_QUICK", N + 1)
     monkeypatch.setattr(jax_peer.Peer, "compile", lambda self, k: pytest.fail("compiled"))
     rows, md = _small_study(monkeypatch)
     assert {r[0] for r in rows} == set(jax_peer.REFERENCE.values())
