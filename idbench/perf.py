@@ -367,11 +367,11 @@ def time_calls(calls, counts):
 def _jax_calls(model, man, calls, budget):
     """The JAX peer on one record (jax_peer): {label: call, or None where not run},
     {label: (compile CPU s, XLA temporary MB)} and {label: CPU s of its first compiled call
-    here} (the prediction of its repeats). ``budget`` {label: True where its predicted time
-    is within the budget}: only those are compiled; a compiled one whose buffers exceed
-    JAX_MEMORY_LIMIT is not run. The matrices are checked equal to idbench's (1e-10), and
-    each run label's cost and gradient to those of its idbench row (jax_peer.REFERENCE,
-    1e-8 relative): AssertionError otherwise."""
+    here} (the prediction of its repeats; the sample of a label timed once). ``budget``
+    {label: True where its predicted time is within the budget}: only those are compiled;
+    a compiled one whose buffers exceed JAX_MEMORY_LIMIT is not run. The matrices are
+    checked equal to idbench's (1e-10), and each run label's cost and gradient to those of
+    its idbench row (jax_peer.REFERENCE, 1e-8 relative): AssertionError otherwise."""
     peer = jax_peer.Peer(model, man)
     peer.check_system()
     out, info, first = {}, {}, {}
@@ -469,7 +469,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
     peak = peak or peak_flops(PEAK_N_QUICK if quick else PEAK_N)
     single = budget or (10.0 if quick else 20.0)    # s, longest single call measured
     total = 1.5 if quick else 3.0                    # s, per implementation and size
-    R = 3 if quick else 5
+    R = 3 if quick else 9            # repeats at most: medians of 40-ms calls need 9
     rows = []
     for label, model, record, others in _workloads():
         d = _dims(model)
@@ -484,7 +484,7 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
         for N in sizes:
             man = record(N)
             calls = _calls(model, man, others)
-            jax_info = {}
+            jax_info, first = {}, {}
             jax_from = JAX_MIN_N_QUICK if quick else JAX_MIN_N
             if use_jax and N >= jax_from:        # a label not yet timed: compiled up to
                 peer_calls, jax_info, first = _jax_calls(model, man, calls, {   # 1e5
@@ -503,7 +503,9 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
                     f"{k} ×{c}" for k, c in counts.items()) + "".join(
                     f"; {k} compiled in {c:.1f} s ({mb:.0f} MB)"
                     for k, (c, mb) in jax_info.items()), flush=True)
-            samples = time_calls(calls, counts)
+            reuse = {k: [first[k]] for k in first if counts.get(k) == 1}  # JAX: its first
+            samples = time_calls(calls, {k: c for k, c in counts.items() if k not in reuse})
+            samples.update(reuse)        # compiled call is the sample of a label timed once
             for k in calls:
                 if k not in pred:                # a JAX label never compiled: no row
                     continue
