@@ -122,9 +122,17 @@ def test_nan_estimates_never_converged():
     assert not res.converged and "non-finite" in res.message
 
 
+def _default_sigint():
+    """In the child: SIGINT as a terminal's Ctrl-C finds it. A test runner started in the
+    background by a shell (``cmd &``) inherits SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler: the interrupted campaign would run to the end."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _run(argv, **kw):
     return subprocess.Popen([sys.executable, "-m", "idbench.cli", *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=_default_sigint, **kw)
 
 
 def _estimates(path):
