@@ -122,17 +122,17 @@ def test_nan_estimates_never_converged():
     assert not res.converged and "non-finite" in res.message
 
 
-def _default_sigint():
-    """In the child: SIGINT as a terminal's Ctrl-C finds it. A test runner started in the
-    background by a shell (``cmd &``) inherits SIGINT ignored, and Python then installs no
-    KeyboardInterrupt handler: the interrupted campaign would run to the end."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+# The CLI as a terminal's Ctrl-C finds it: a test run started in the background by a shell
+# (``cmd &``) hands its children SIGINT ignored, and Python then installs no
+# KeyboardInterrupt handler, so an "interrupted" campaign would run to its end. Reset in the
+# child's own code (a preexec_fn would fork a process that has JAX's threads).
+_CLI = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "runpy.run_module('idbench.cli', run_name='__main__', alter_sys=True)")
 
 
 def _run(argv, **kw):
-    return subprocess.Popen([sys.executable, "-m", "idbench.cli", *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            preexec_fn=_default_sigint, **kw)
+    return subprocess.Popen([sys.executable, "-c", _CLI, *argv], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
 
 
 def _estimates(path):
