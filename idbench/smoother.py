@@ -283,7 +283,7 @@ def forward_pass(bp, Phis, Gu, Gw, Hs, D, Rt, pat, u, z, x0, x0bar=None, P0inv=N
         AsT, MT = np.zeros((n, n)), np.zeros((n, n))
         UT[:, :n] = Gu.T
     single = Rt.shape[0] == 1 and (pat.size == 0 or pat.min() >= 0)
-    rdiag = np.ascontiguousarray(np.diag(Rt[0]))
+    rdiag = np.diag(Rt[0]).copy()    # writable for every m: one compiled signature
     rmode = (kernels.WEIGHT_PER_PATTERN if not single else kernels.WEIGHT_DIAGONAL
              if not np.any(Rt[0] - np.diag(rdiag)) else kernels.WEIGHT_DENSE)
     dyn, meas, rec = (Dynamics(Phi, Gu, Gw, bp.Qinv), Measurement(H, D, Rt, pat, rdiag, rmode),
