@@ -20,15 +20,21 @@ SCENARIOS = ("scalar-doublet", "scalar-noise", "scalar-multi", "bo105-3211")
 MAX_ITER = 3          # a few iterations reach every kernel a fit runs; the answer is unused
 
 
+# filter-error-ml on the exact (time-varying) filter: its sensitivity kernels are the
+# longest single compilation (~20 s) and smoothing-ml's CRB needs them too; fitted first in
+# the filter-based process, they are in the cache when smoothing-ml reaches them
+EXACT_FILTER = ("scalar-doublet", "correct-q", "filter-error-ml", (("steady_state", False),))
+
+
 def workloads():
-    """(scenario, variant, bench label) of every fit to run: each scenario's benchmark
-    methods and options per variant, and every other shipped method with its defaults on
-    the first variant of the scalar scenarios (on BO-105, statsmodels-ml alone takes a
-    minute and a half and compiles nothing)."""
+    """(scenario, variant, bench label, extra options) of every fit to run: each scenario's
+    benchmark methods and options per variant, every other shipped method with its defaults
+    on the first variant of the scalar scenarios (on BO-105, statsmodels-ml alone takes a
+    minute and a half and compiles nothing), and EXACT_FILTER."""
     from .method import registry
     from .scenario import bench_settings
     from .simulate import find_scenario
-    out = []
+    out = [EXACT_FILTER]
     for name in SCENARIOS:
         sc = find_scenario(name)
         for i, variant in enumerate(sc.variants):
@@ -36,12 +42,13 @@ def workloads():
             if i == 0 and name.startswith("scalar"):
                 labels += [m for m, entry in registry().items()
                            if entry.cls is not None and m not in labels]
-            out += [(name, variant, label) for label in labels]
+            out += [(name, variant, label, ()) for label in labels]
     return out
 
 
 def run(jobs_):
-    """Fit each (scenario, variant, label) of ``jobs_`` once; the seconds it took."""
+    """Fit each (scenario, variant, label, extra options) of ``jobs_`` once; the seconds it
+    took."""
     import numpy as np
 
     from .method import get_method
@@ -50,14 +57,14 @@ def run(jobs_):
     from .simulate import find_scenario
     t0 = time.perf_counter()
     data = {}
-    for name, variant, label in jobs_:
+    for name, variant, label, extra in jobs_:
         sc = find_scenario(name)
         if name not in data:
             data[name] = sc.simulate(int(sc.doc.get("simulation", {}).get("seed", 0)))
         method = get_method(label.split("/", 1)[0])
         try:
             opts = method_options(sc, method, variant, label=label)
-            opts["max_iter"] = MAX_ITER
+            opts.update(extra, max_iter=MAX_ITER)
             with warnings.catch_warnings(), np.errstate(all="ignore"):
                 warnings.simplefilter("ignore")
                 method.fit(Problem(sc.model(variant), data[name]), opts)
@@ -73,7 +80,8 @@ def split(items, parts):
     """``items`` in ``parts`` lists that compile different kernels as far as possible: the
     smoother-based methods (smoothing kernels, tangent and likelihood passes) apart from the
     filter-based ones (sensitivity filters, adjoint, Kalman), so that two processes do not
-    compile the same kernel side by side; more parts deal each family round-robin."""
+    compile the same kernel side by side; more parts deal each family round-robin. The
+    order is kept: EXACT_FILTER starts the filter-based part."""
     smooth = [w for w in items if w[2].split("/", 1)[0] in SMOOTHING]
     other = [w for w in items if w not in smooth]
     if parts == 1:
