@@ -23,7 +23,8 @@ evaluations do not; measured at N = 1e5 on BO-105: 1377 minor faults and 0.16 s 
 time in the exact smoothing pass's first call, 266 and < 0.03 s in the next ones), repeats
 interleaved across implementations, medians.
 Implementations too slow for a size (the single-call time predicted from the last measured
-size, linear in N, above the budget) are extrapolated linearly from that size and marked
+size, linear in N, above the budget: 20 s, 5 s for the peers statsmodels and filterpy, whose
+per-sample loops are linear in N) are extrapolated linearly from that size and marked
 ``extrapolated`` in perf.csv (hollow markers, dashed lines in perf.png).
 """
 from __future__ import annotations
@@ -62,6 +63,8 @@ IMPLEMENTATIONS = ("smoothing-id", "smoothing-id-steady", "filter-error-ml",
                    "smoothing-ml-steady-noise", "augmented-smoother",
                    "statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
 P_STUDY = ("smoothing-ml-steady-p2", "smoothing-ml-steady-noise")   # BO-105 only
+PEERS = ("statsmodels-loglike", "statsmodels-score", "filterpy-filter-smoother")
+PEER_BUDGET = 5.0          # s, longest single peer call measured (make bench's time)
 JAX_IMPLEMENTATIONS = jax_peer.LABELS   # BO-105 only, when JAX is installed (jax_peer)
 JAX_MEMORY_LIMIT = 4e9     # B: a JAX row whose XLA buffers would exceed this is extrapolated
 JAX_MIN_N = 100000         # JAX rows from this N on: XLA compiles per record length (~25 s
@@ -496,7 +499,8 @@ def perf_rows(sizes=SIZES, memory_sizes=MEMORY_SIZES, quick=False, peak=None,
             counts = {}
             for k in calls:
                 t = pred.get(k, math.inf) * N
-                if t <= single and calls[k] is not None:
+                limit = min(single, PEER_BUDGET) if k in PEERS else single
+                if t <= limit and calls[k] is not None:
                     counts[k] = max(1, min(R, int(total / max(t, 1e-9))))
             if progress:
                 print(f"perf: {label} N = {N}: " + ", ".join(
