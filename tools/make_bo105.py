@@ -218,8 +218,8 @@ steady_state = true
 gradient = "adjoint"
 
 # x0-fixed also runs smoothing-ml (the exact likelihood from the smoothing pass, its default
-# options: BFGS from the Gauss–Newton matrix of J*, CRB by central differences of the exact
-# gradient), the sound method built on the paper's pass, beside ML.
+# options: BFGS from the Gauss–Newton matrix of J*, CRB from the eq. 14 information of the
+# exact likelihood), the sound method built on the paper's pass, beside ML.
 [variants.x0-fixed]
 bench.methods = ["smoothing-id", "filter-error-ml", "smoothing-id/newton",
                  "filter-error-ml/adjoint", "smoothing-ml"]
